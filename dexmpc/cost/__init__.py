@@ -1,0 +1,1 @@
+"""Cost terms (the paper's Table II), norms and weights."""

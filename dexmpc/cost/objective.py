@@ -1,0 +1,73 @@
+"""The objective J = sum_t sum_i w_i n_i(r_i(x_t)) over a rollout, with per-term breakdowns.
+
+J sums (does not average) the running cost over the horizon's T steps, as Eq. (3) of the paper;
+so J scales with T and weights tuned at one T carry over only roughly to another.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dexmpc.cost.norms import NORMS, signed_quadratic
+from dexmpc.cost.residuals import Targets, residuals
+from dexmpc.cost.weights import TERM_NAMES, CostConfig, NormChoice
+from dexmpc.models.scene import Scene
+
+DEFAULT_NORMS: dict[str, NormChoice] = {
+    "in_hand": NormChoice(name="quadratic"),
+    "orientation": NormChoice(name="quadratic"),
+    "linear_velocity": NormChoice(name="quadratic"),
+    "height": NormChoice(name="abs"),
+    "flat_hand": NormChoice(name="quadratic"),
+    "hold_ball": NormChoice(name="quadratic"),
+    "faive_actuator": NormChoice(name="quadratic"),
+    "panda_actuator": NormChoice(name="quadratic"),
+}
+
+
+class Objective:
+    """Evaluates the cost of sensor trajectories for one weight set and the task's targets."""
+
+    def __init__(self, scene: Scene, cost: CostConfig, targets: Targets) -> None:
+        self.scene = scene
+        self.cost = cost
+        self.targets = targets
+        self.norms = {name: cost.norms.get(name, DEFAULT_NORMS[name]) for name in TERM_NAMES}
+        w = cost.weights
+        self._weights: dict[str, np.ndarray] = {
+            name: np.atleast_1d(np.asarray(getattr(w, name), dtype=float)) for name in TERM_NAMES
+        }
+
+    def term_costs(self, sensordata: np.ndarray) -> dict[str, np.ndarray]:
+        """Per-term running cost, each shaped like sensordata without its last axis."""
+        res = residuals(self.scene, sensordata, self.targets)
+        shape = sensordata.shape[:-1]
+        out: dict[str, np.ndarray] = {}
+        for name in TERM_NAMES:
+            weight = self._weights[name]
+            r = res[name]
+            if not np.any(weight) or r.shape[-1] == 0:
+                out[name] = np.zeros(shape)
+                continue
+            choice = self.norms[name]
+            norm = NORMS[choice.name]
+            if weight.size == 1:
+                out[name] = weight[0] * norm(r, choice.param)
+                continue
+            # per-axis weights: sum_j w_j n(r_j); negative velocity weights reward +v_j
+            total = np.zeros(shape)
+            for j, w_j in enumerate(weight):
+                if w_j == 0.0:
+                    continue
+                component = r[..., j : j + 1]
+                if w_j < 0.0:
+                    total += w_j * signed_quadratic(component)
+                else:
+                    total += w_j * norm(component, choice.param)
+            out[name] = total
+        return out
+
+    def __call__(self, sensordata: np.ndarray) -> np.ndarray:
+        """Total return J per trajectory: sensordata (K, T, ns) -> (K,)."""
+        terms = self.term_costs(sensordata)
+        return sum(terms.values()).sum(axis=-1)

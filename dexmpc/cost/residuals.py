@@ -1,0 +1,79 @@
+"""Residuals r_i(x) of the eight terms, vectorised over any leading (K, T) axes.
+
+Everything is read from sensors expressed in the hand frame (dexmpc.models.scene), so a residual
+is a slice plus, for some terms, a target the task sets each control step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dexmpc.models.scene import Scene
+
+
+@dataclass
+class Targets:
+    """What the task currently asks for; the task updates these, the costs read them."""
+
+    ball_quat: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
+    height: float = 0.0  # ball height above its resting point in the palm (hand z, m)
+    hold_pose: np.ndarray = field(default_factory=lambda: np.zeros(11))
+    flat_pose: np.ndarray = field(default_factory=lambda: np.zeros(11))
+
+
+def quat_conjugate(q: np.ndarray) -> np.ndarray:
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of (..., 4) arrays (w, x, y, z)."""
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def quat_difference(q: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis * angle, rad) taking `target` to `q`, in [0, pi] (like mju_subQuat)."""
+    err = quat_multiply(quat_conjugate(target), q)
+    err = np.where(err[..., :1] < 0, -err, err)  # shortest way round
+    vec = err[..., 1:]
+    sin_half = np.linalg.norm(vec, axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(sin_half, err[..., :1])
+    scale = np.where(sin_half > 1e-12, angle / np.maximum(sin_half, 1e-12), 2.0)
+    return vec * scale
+
+
+def axis_angle_quat(axis: np.ndarray, angle: float) -> np.ndarray:
+    axis = np.asarray(axis, dtype=float)
+    axis = axis / np.linalg.norm(axis)
+    return np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis])
+
+
+def residuals(scene: Scene, sensordata: np.ndarray, targets: Targets) -> dict[str, np.ndarray]:
+    """All residuals, each (..., d), from (..., nsensordata)."""
+    ball_pos = scene.sensor(sensordata, "ball_pos")
+    hand_q = scene.sensor(sensordata, "hand_qpos")
+    out = {
+        "in_hand": ball_pos,
+        "orientation": quat_difference(scene.sensor(sensordata, "ball_quat"), targets.ball_quat),
+        "linear_velocity": scene.sensor(sensordata, "ball_linvel"),
+        "height": ball_pos[..., 2:3] - targets.height,
+        "flat_hand": hand_q - targets.flat_pose,
+        "hold_ball": hand_q - targets.hold_pose,
+        "faive_actuator": scene.sensor(sensordata, "hand_qvel"),
+    }
+    if "arm_qvel" in scene.sensors:
+        out["panda_actuator"] = scene.sensor(sensordata, "arm_qvel")
+    else:
+        out["panda_actuator"] = np.zeros(sensordata.shape[:-1] + (0,))
+    return out

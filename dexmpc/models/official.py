@@ -1,0 +1,101 @@
+"""Loader for the authors' MJCF of the Faive Hand P0 (srl-ethz/faive_gym_oss, Apache-2.0).
+
+The project does not ship that model; users who have it pass its path. It is rotated into the hand
+frame of `dexmpc.models.p0_params` (its own frame has the fingers along +y and the palm facing -z)
+and its actuators are renamed to the canonical names, so every task runs on it unchanged.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from dexmpc.models.p0_params import ACTUATOR_NAMES
+from dexmpc.models.hand_spec import HandSpec
+
+OFFICIAL_ACTUATORS: dict[str, str] = {
+    "root2thumb_base": "thumb_cmc",
+    "thumb_base2pp": "thumb_mcp",
+    "thumb_pp2mp": "thumb_pip",
+    "root2index_pp": "index_mcp",
+    "index_pp2mp": "index_pip",
+    "root2middle_pp": "middle_mcp",
+    "middle_pp2mp": "middle_pip",
+    "root2ring_pp": "ring_mcp",
+    "ring_pp2mp": "ring_pip",
+    "root2pinky_pp": "pinky_mcp",
+    "pinky_pp2mp": "pinky_pip",
+}
+
+# Rotation taking the official frame (fingers +y, palm normal -z) to the hand frame
+# (fingers +x, palm normal +z): official x -> hand y, official y -> hand x, official z -> hand -z.
+OFFICIAL_TO_HAND = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+# Where on the palm the ball rests, in the hand frame (x, y); the height is found by ray casting.
+PALM_CENTER_XY = (0.065, -0.005)
+
+
+class ModelLoadError(RuntimeError):
+    """A model file is missing or unreadable."""
+
+
+def _inline_includes(path: Path, seen: set[Path] | None = None) -> str:
+    """The MJCF text with <include file=.../> replaced by the included documents' bodies."""
+    seen = seen or set()
+    if path in seen:
+        raise ModelLoadError(f"include cycle at {path}")
+    seen.add(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ModelLoadError(f"cannot read model file {path}: {exc.strerror or exc}") from exc
+
+    def replace(match: re.Match[str]) -> str:
+        inner = _inline_includes(path.parent / match.group(1), seen)
+        body = re.search(r"<mujoco[^>]*>(.*)</mujoco>", inner, re.S)
+        if body is None:
+            raise ModelLoadError(f"{match.group(1)} is not an MJCF document")
+        return body.group(1)
+
+    return re.sub(r'<include\s+file="([^"]+)"\s*/>', replace, text)
+
+
+def official_hand_spec(path: str | Path) -> HandSpec:
+    """The official P0 MJCF, its root turned into the hand frame."""
+    path = Path(path).expanduser().resolve()
+    if not path.is_file():
+        raise ModelLoadError(f"official model not found: {path}")
+    text = _inline_includes(path)
+    # MuJoCo 3/4 rejects <option collision="all"/> (the old default anyway): drop it in memory.
+    text = re.sub(r'\s+collision="[^"]*"', "", text)
+    try:
+        official = mujoco.MjSpec.from_string(text)
+    except Exception as exc:  # mujoco raises ValueError with the parser's message
+        raise ModelLoadError(f"cannot parse {path}: {str(exc).splitlines()[0]}") from exc
+    official.meshdir = str(path.parent)
+    for old, new in OFFICIAL_ACTUATORS.items():
+        official.actuator(old).name = new
+    order = [a.name for a in official.actuators]
+    if order != list(ACTUATOR_NAMES):
+        raise ModelLoadError(f"unexpected actuators in {path}: {order}")
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, OFFICIAL_TO_HAND.flatten())
+    official.body("root").quat = quat
+    palm = np.array([*PALM_CENTER_XY, _palm_height(official)])
+    return HandSpec(official, "root", OFFICIAL_TO_HAND.copy(), palm)
+
+
+def _palm_height(spec: mujoco.MjSpec) -> float:
+    """Height (hand z) of the palm surface under PALM_CENTER_XY, by a ray cast from above."""
+    model = spec.compile()  # root already turned into the hand frame, not yet tilted
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    start = np.array([*PALM_CENTER_XY, 0.3])
+    geomid = np.array([-1], dtype=np.int32)
+    dist = mujoco.mj_ray(model, data, start, np.array([0.0, 0.0, -1.0]), None, 1, -1, geomid)
+    if dist < 0:
+        raise ModelLoadError("could not find the palm surface of the official model")
+    return float(start[2] - dist)

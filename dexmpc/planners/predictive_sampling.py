@@ -1,0 +1,105 @@
+"""Predictive Sampling (Howell et al. 2022), as in MuJoCo MPC and the paper.
+
+Each iteration: re-time the nominal spline to now (knots at now + k * H / (S - 1), values taken
+from the previous nominal), draw K - 1 candidates knots + sigma * (half the control range) * N(0, 1)
+(mjpc's scaling), clamp to the control limits, keep the un-noised nominal as candidate 0, roll all
+K out for T steps from the current state, and make the lowest-cost candidate the new nominal.
+Candidates whose rollout diverges (non-finite or exploding state) cost +inf and are never chosen.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from dexmpc.planners import spline
+from dexmpc.planners.rollout_backend import RolloutBackend
+
+# cost of a candidate trajectory batch: sensordata (K, T, ns) -> (K,)
+CostFn = Callable[[np.ndarray], np.ndarray]
+
+DIVERGED_STATE = 1e4  # |state| beyond this counts as a blown-up simulation
+
+
+class PlannerConfig(BaseModel):
+    """Table I parameters: spline order O, knots S, candidates K, horizon T (steps), noise sigma."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    order: int = Field(0, ge=0, le=3)
+    num_knots: int = Field(5, ge=1, le=64)
+    num_samples: int = Field(10, ge=1, le=4096)
+    horizon: int = Field(25, ge=1, le=2000)
+    sigma: float = Field(0.1, ge=0.0, le=10.0)
+
+
+@dataclass
+class PlanResult:
+    costs: np.ndarray  # (K,)
+    best: int
+    best_sensordata: np.ndarray  # (T, ns)
+
+
+class PredictiveSampling:
+    def __init__(
+        self,
+        config: PlannerConfig,
+        backend: RolloutBackend,
+        ctrl_low: np.ndarray,
+        ctrl_high: np.ndarray,
+        seed: int = 0,
+    ) -> None:
+        self.config = config
+        self.backend = backend
+        self.low = np.asarray(ctrl_low, dtype=float)
+        self.high = np.asarray(ctrl_high, dtype=float)
+        self.noise_scale = config.sigma * 0.5 * (self.high - self.low)
+        self.dt = backend.model.opt.timestep
+        self.span = config.horizon * self.dt
+        self.rng = np.random.default_rng(seed)
+        self.knot_times = np.zeros(config.num_knots)
+        self.knots = np.zeros((config.num_knots, self.low.size))
+
+    def reset(self, ctrl: np.ndarray, time: float = 0.0) -> None:
+        """Nominal = hold `ctrl` over the whole horizon starting at `time`."""
+        self.knot_times = self._knot_times(time)
+        self.knots = np.tile(np.clip(ctrl, self.low, self.high), (self.config.num_knots, 1))
+
+    def _knot_times(self, now: float) -> np.ndarray:
+        s = self.config.num_knots
+        return now + (np.arange(s) * self.span / (s - 1) if s > 1 else np.zeros(1))
+
+    def action(self, time: float) -> np.ndarray:
+        """The nominal's control at `time`."""
+        return spline.evaluate(self.knot_times, self.knots[None], np.array([time]), self.config.order)[0, 0]
+
+    def sample(self, now: float) -> tuple[np.ndarray, np.ndarray]:
+        """Re-timed knot times (S,) and candidate knots (K, S, nu); candidate 0 is the nominal."""
+        cfg = self.config
+        times = self._knot_times(now)
+        nominal = spline.evaluate(self.knot_times, self.knots[None], times, cfg.order)[0]
+        noise = self.rng.standard_normal((cfg.num_samples - 1, cfg.num_knots, self.low.size))
+        candidates = np.concatenate([nominal[None], nominal[None] + noise * self.noise_scale])
+        np.clip(candidates, self.low, self.high, out=candidates)
+        return times, candidates
+
+    def iterate(self, state: np.ndarray, now: float, cost: CostFn) -> PlanResult:
+        """One planning iteration from `state` at time `now`; updates the nominal."""
+        cfg = self.config
+        times, candidates = self.sample(now)
+        steps = now + np.arange(cfg.horizon) * self.dt
+        controls = spline.evaluate(times, candidates, steps, cfg.order)
+        states, sensordata = self.backend.run(state, controls)
+        costs = np.asarray(cost(sensordata), dtype=float)
+        # column 0 of a full-physics state is the time
+        bad = ~np.isfinite(costs) | ~np.all(np.abs(states[..., 1:]) < DIVERGED_STATE, axis=(1, 2))
+        costs[bad] = np.inf
+        best = int(np.argmin(costs))
+        if np.isfinite(costs[best]):
+            self.knot_times, self.knots = times, candidates[best]
+        else:  # everything diverged: keep the re-timed nominal
+            self.knot_times, self.knots = times, candidates[0]
+        return PlanResult(costs=costs, best=best, best_sensordata=sensordata[best].copy())

@@ -1,0 +1,65 @@
+"""The one place that talks to mujoco.rollout: a persistent thread pool and its MjData."""
+
+from __future__ import annotations
+
+import os
+
+import mujoco
+import numpy as np
+from mujoco import rollout
+
+STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
+
+
+def get_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+    state = np.empty(mujoco.mj_stateSize(model, STATE_SPEC))
+    mujoco.mj_getState(model, data, state, STATE_SPEC)
+    return state
+
+
+def set_state(model: mujoco.MjModel, data: mujoco.MjData, state: np.ndarray) -> None:
+    mujoco.mj_setState(model, data, state, STATE_SPEC)
+
+
+class RolloutBackend:
+    """Rolls K open-loop control sequences out from one state on `nthread` threads."""
+
+    def __init__(self, model: mujoco.MjModel, nthread: int | None = None) -> None:
+        self.model = model
+        self.nthread = max(1, nthread if nthread is not None else (os.cpu_count() or 1))
+        self.datas = [mujoco.MjData(model) for _ in range(self.nthread)]
+        self._pool = rollout.Rollout(nthread=self.nthread if self.nthread > 1 else 0)
+        self.nstate = mujoco.mj_stateSize(model, STATE_SPEC)
+        self._buffers: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    def run(self, initial_state: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """controls (K, T, nu) from initial_state (nstate,) -> states (K, T, nstate), sensors (K, T, ns).
+
+        Output buffers are reused between calls of the same shape; copy them to keep them.
+        """
+        k, t, _ = controls.shape
+        if (k, t) not in self._buffers:
+            self._buffers[(k, t)] = (
+                np.empty((k, t, self.nstate)),
+                np.empty((k, t, self.model.nsensordata)),
+            )
+        state, sensordata = self._buffers[(k, t)]
+        x0 = np.broadcast_to(initial_state, (k, self.nstate))
+        self._pool.rollout(
+            self.model,
+            self.datas,
+            np.ascontiguousarray(x0),
+            np.ascontiguousarray(controls),
+            state=state,
+            sensordata=sensordata,
+        )
+        return state, sensordata
+
+    def close(self) -> None:
+        self._pool.close()
+
+    def __enter__(self) -> RolloutBackend:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

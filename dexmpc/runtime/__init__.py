@@ -1,0 +1,1 @@
+"""Closing the loop: a plant, a planner, a task, at 30 Hz."""

@@ -1,0 +1,1 @@
+"""Tasks: a scene, a cost (weights + targets) and metrics. They know nothing of the planner."""

@@ -1,0 +1,71 @@
+"""What every task provides to the closed loop."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dexmpc.cost.objective import Objective
+from dexmpc.cost.residuals import Targets
+from dexmpc.cost.weights import CostConfig
+from dexmpc.models.p0_params import ACTUATOR_NAMES
+from dexmpc.models.scene import Scene
+from dexmpc.planners.predictive_sampling import PlannerConfig
+
+# A relaxed cupped hand that cradles the ball on a palm tilted fingertips-down (rad, per actuator).
+HOLD_POSE = np.array([1.2, 0.0, 0.3, 0.4, 0.6, 0.4, 0.6, 0.4, 0.6, 0.4, 0.6])
+FLAT_POSE = np.zeros(len(ACTUATOR_NAMES))
+
+
+class TaskError(ValueError):
+    """Bad task name or option; the message is one line for the user."""
+
+
+@dataclass
+class EpisodeLog:
+    """The plant at every control step, plus the chosen plan's per-term costs."""
+
+    times: list[float] = field(default_factory=list)
+    sensordata: list[np.ndarray] = field(default_factory=list)
+    term_costs: list[dict[str, float]] = field(default_factory=list)
+    drop_times: list[float] = field(default_factory=list)
+
+    def array(self) -> np.ndarray:
+        return np.asarray(self.sensordata)
+
+
+class Task(ABC):
+    name: str = ""
+    planner_defaults: PlannerConfig = PlannerConfig()
+    default_cost: CostConfig = CostConfig()
+
+    def __init__(self, scene: Scene, cost: CostConfig | None = None) -> None:
+        self.scene = scene
+        self.cost = cost or self.default_cost
+        self.targets = Targets(hold_pose=HOLD_POSE.copy(), flat_pose=FLAT_POSE.copy())
+        self.objective = Objective(scene, self.cost, self.targets)
+
+    def initial_ctrl(self) -> np.ndarray:
+        return np.clip(HOLD_POSE, self.scene.ctrl_low, self.scene.ctrl_high)
+
+    def update_targets(self, sensordata: np.ndarray, time: float) -> None:
+        """Called once per control step with the plant's sensors, before planning."""
+
+    def is_dropped(self, sensordata: np.ndarray) -> bool:
+        """The ball has left the hand: more than a radius below its resting point, far from the
+        palm, or on the floor."""
+        r = self.scene.options.ball_radius
+        rel = self.scene.sensor(sensordata, "ball_pos")
+        world_z = self.scene.sensor(sensordata, "ball_world_pos")[2]
+        floor_z = -0.25 + r + 0.005
+        return bool(rel[2] < -r or np.linalg.norm(rel) > 0.12 or world_z < floor_z)
+
+    @abstractmethod
+    def metrics(self, log: EpisodeLog, duration: float) -> dict[str, float]:
+        """The task's metrics from a finished episode."""
+
+    def describe(self) -> dict:
+        """Task options for the JSON config block."""
+        return {}

@@ -1,0 +1,75 @@
+"""Ball rolling about a hand-frame axis at a desired 1 rad/s.
+
+Each control step the target orientation becomes the ball's current orientation turned 60 degrees
+about the axis (as the paper does on hardware), so the planner always chases a rotation ahead.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dexmpc.cost.residuals import axis_angle_quat, quat_multiply
+from dexmpc.cost.weights import CostConfig, NormChoice, Weights
+from dexmpc.models.scene import Scene
+from dexmpc.planners.predictive_sampling import PlannerConfig
+from dexmpc.tasks.base import EpisodeLog, Task, TaskError
+
+AXES: dict[str, np.ndarray] = {
+    f"{sign}{name}": s * np.eye(3)[i]
+    for i, name in enumerate("xyz")
+    for sign, s in (("+", 1.0), ("-", -1.0))
+}
+
+LEAD_ANGLE = np.deg2rad(60.0)
+DESIRED_SPEED = 1.0  # rad/s
+
+# The paper's exhaustive-search rolling weights (Section IV-A).
+PAPER_WEIGHTS = Weights(
+    in_hand=(1000, 1000, 1000),
+    orientation=20,
+    linear_velocity=(10, 10, 10),
+    height=0,
+    flat_hand=0,
+    hold_ball=10,
+    faive_actuator=0.1,
+)
+
+
+def parse_axis(text: str) -> str:
+    key = text.strip().lower()
+    if key in ("x", "y", "z"):
+        key = "+" + key
+    if key not in AXES:
+        raise TaskError(f"unknown axis {text!r}; choose from {', '.join(AXES)}")
+    return key
+
+
+class RollingTask(Task):
+    name = "rolling"
+    planner_defaults = PlannerConfig(order=0, num_knots=5, num_samples=10, horizon=25, sigma=0.1)
+    default_cost = CostConfig(weights=PAPER_WEIGHTS, norms={"in_hand": NormChoice(name="quadratic")})
+
+    def __init__(self, scene: Scene, cost: CostConfig | None = None, axis: str = "-y") -> None:
+        super().__init__(scene, cost)
+        self.axis_name = parse_axis(axis)
+        self.axis = AXES[self.axis_name]
+        self._lead = axis_angle_quat(self.axis, LEAD_ANGLE)
+
+    def update_targets(self, sensordata: np.ndarray, time: float) -> None:
+        quat = self.scene.sensor(sensordata, "ball_quat")
+        # turn about the hand-frame axis: left-multiply the hand-frame orientation
+        self.targets.ball_quat = quat_multiply(self._lead, quat)
+
+    def metrics(self, log: EpisodeLog, duration: float) -> dict[str, float]:
+        data = log.array()
+        omega = self.scene.sensor(data, "ball_angvel") @ self.axis if len(data) else np.zeros(1)
+        minutes = max(duration, 1e-9) / 60.0
+        return {
+            "rotational_velocity_rad_s": float(np.mean(omega)),
+            "drops_per_minute": len(log.drop_times) / minutes,
+            "drops": float(len(log.drop_times)),
+            "duration_s": float(duration),
+        }
+
+    def describe(self) -> dict:
+        return {"axis": self.axis_name, "desired_speed_rad_s": DESIRED_SPEED, "lead_angle_deg": 60.0}
