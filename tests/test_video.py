@@ -67,12 +67,8 @@ def _read_mp4(path: Path) -> list[np.ndarray]:
 def test_records_mp4_that_decodes(tmp_path: Path, camera: str | None) -> None:
     model = _model()
     out = tmp_path / "run" / "video.mp4"
-    with VideoRecorder(
-        model, out, width=W, height=H, camera=camera, keep_frames=5
-    ) as rec:
-        assert rec.available, (
-            "EGL rendering unavailable (install libegl1 libegl-mesa0 ...)"
-        )
+    with VideoRecorder(model, out, width=W, height=H, camera=camera, keep_frames=5) as rec:
+        assert rec.available, "EGL rendering unavailable (install libegl1 libegl-mesa0 ...)"
         _record(model, rec, N)
     assert rec.close() is None  # already closed by the context manager
     assert out.exists()
@@ -155,11 +151,7 @@ def test_no_gl_context_warns_and_disables(tmp_path: Path) -> None:
     assert res["available"] is False
     assert res["result"] is None
     assert res["frames"] == 0
-    msgs = [
-        m
-        for m in res["warnings"]
-        if m.startswith("video disabled: no OpenGL context (")
-    ]
+    msgs = [m for m in res["warnings"] if m.startswith("video disabled: no OpenGL context (")]
     assert len(msgs) == 1, res["warnings"]
     assert msgs[0].endswith("metrics are unaffected")
     assert not out.exists()

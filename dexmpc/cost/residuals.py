@@ -75,5 +75,5 @@ def residuals(scene: Scene, sensordata: np.ndarray, targets: Targets) -> dict[st
     if "arm_qvel" in scene.sensors:
         out["panda_actuator"] = scene.sensor(sensordata, "arm_qvel")
     else:
-        out["panda_actuator"] = np.zeros(sensordata.shape[:-1] + (0,))
+        out["panda_actuator"] = np.zeros((*sensordata.shape[:-1], 0))
     return out

@@ -30,9 +30,7 @@ import numpy as np
 from PIL import Image
 
 # Must run before the first `import mujoco` in the process to take effect.
-_MUJOCO_PREIMPORTED_WITHOUT_GL = (
-    "mujoco" in sys.modules and "MUJOCO_GL" not in os.environ
-)
+_MUJOCO_PREIMPORTED_WITHOUT_GL = "mujoco" in sys.modules and "MUJOCO_GL" not in os.environ
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco  # noqa: E402, RUF100
@@ -64,9 +62,7 @@ def _free_camera(model: mujoco.MjModel) -> mujoco.MjvCamera:
     return cam
 
 
-def _resolve_camera(
-    model: mujoco.MjModel, camera: str | int | None
-) -> int | mujoco.MjvCamera:
+def _resolve_camera(model: mujoco.MjModel, camera: str | int | None) -> int | mujoco.MjvCamera:
     if camera is None:
         return _free_camera(model)
     if isinstance(camera, str):
@@ -110,9 +106,7 @@ class VideoRecorder:
         self.frame_count = 0
         self.available = False
         self._camera = _resolve_camera(model, camera)
-        self._frames: collections.deque[np.ndarray] = collections.deque(
-            maxlen=max(keep_frames, 0)
-        )
+        self._frames: collections.deque[np.ndarray] = collections.deque(maxlen=max(keep_frames, 0))
         self._writer: Any = None
         self._renderer: mujoco.Renderer | None = None
 

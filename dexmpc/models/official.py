@@ -13,8 +13,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from dexmpc.models.p0_params import ACTUATOR_NAMES
 from dexmpc.models.hand_spec import HandSpec
+from dexmpc.models.p0_params import ACTUATOR_NAMES
 
 OFFICIAL_ACTUATORS: dict[str, str] = {
     "root2thumb_base": "thumb_cmc",

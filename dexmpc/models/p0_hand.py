@@ -18,7 +18,6 @@ import mujoco
 import numpy as np
 
 from dexmpc.models.hand_spec import HandSpec
-
 from dexmpc.models.p0_params import FingerParams, HandParams
 
 # contype/conaffinity bits: hand (1, 0) touches the ball (3, 3); the floor (2, 2) touches the ball.
@@ -66,7 +65,7 @@ def _rolling_chain(
     closers = []
     prev_span = 0.0
     for i, ((jname, spacing, jrange), link, length, mass, radius) in enumerate(
-        zip(joints, link_names, link_lengths, link_masses, link_radii)
+        zip(joints, link_names, link_lengths, link_masses, link_radii, strict=True)
     ):
         next_spacing = joints[i + 1][1] if i + 1 < len(joints) else 0.0
         # distance from this link's origin (hinge b) to the next joint's hinge a (or the tip)
@@ -135,6 +134,9 @@ def hand_xml(p: HandParams | None = None) -> str:
     """The hand as a standalone MJCF document: a root body `hand` in the hand frame."""
     p = p or HandParams()
     palm_cx = p.palm_start_x + p.palm_length / 2
+    knuckle_cx = p.palm_start_x + p.palm_length + p.knuckle_length / 2
+    base_size = _fmt(p.base_length / 2, p.base_width / 2, (p.base_height + p.base_depth) / 2)
+    base_c = (p.palm_start_x - p.base_length / 2, 0.0, (p.base_height - p.base_depth) / 2)
     fingers = "".join(_finger_xml(f, p) for f in p.fingers)
     tendons = []
     actuators = [
@@ -173,6 +175,10 @@ def hand_xml(p: HandParams | None = None) -> str:
     <body name="hand">
       <geom name="palm" type="box" size="{_fmt(p.palm_length / 2, p.palm_width / 2, p.palm_thickness / 2)}"
             pos="{_fmt(palm_cx, 0, -p.palm_thickness / 2)}" mass="0.14" {HAND_CONTACT} rgba="0.3 0.3 0.32 1"/>
+      <geom name="knuckles" type="box" size="{_fmt(p.knuckle_length / 2, p.palm_width / 2, p.palm_thickness / 2)}"
+            pos="{_fmt(knuckle_cx, 0, -p.palm_thickness / 2)}" mass="0.01" {HAND_CONTACT} rgba="0.3 0.3 0.32 1"/>
+      <geom name="base" type="box" size="{base_size}"
+            pos="{_fmt(base_c[0], base_c[1], base_c[2])}" mass="1.0" {HAND_CONTACT} rgba="0.15 0.15 0.17 1"/>
       {_thumb_xml(p)}
       {fingers}
     </body>
@@ -185,5 +191,5 @@ def hand_xml(p: HandParams | None = None) -> str:
 def hand_spec(p: HandParams | None = None) -> HandSpec:
     """Our P0 hand, ready for the scene builder."""
     p = p or HandParams()
-    palm_center = np.array([p.palm_start_x + p.palm_length / 2, 0.0, 0.0])
+    palm_center = np.array([p.palm_center_x, 0.0, 0.0])
     return HandSpec(mujoco.MjSpec.from_string(hand_xml(p)), "hand", np.eye(3), palm_center)

@@ -41,7 +41,14 @@ class HandParams:
     palm_length: float = 0.086  # along x
     palm_width: float = 0.077  # along y
     palm_thickness: float = 0.020
-    palm_start_x: float = 0.020  # x of the palm's wrist edge
+    palm_start_x: float = 0.005  # x of the palm's wrist edge
+    palm_center_x: float = 0.060  # where the ball rests (ball clear of the wrist base)
+    knuckle_length: float = 0.014  # strip between the palm and the MCP joints
+    # the wrist base (motor housing) behind the palm stands this high above the palm surface
+    base_length: float = 0.10
+    base_width: float = 0.090
+    base_height: float = 0.060
+    base_depth: float = 0.070
     link_radii: tuple[float, float, float] = (0.0085, 0.0070, 0.0065)  # ~17/14/13 mm thick
     link_width: float = 0.017
     # spacing of the two virtual hinges of each rolling contact joint (MCP, PIP, DIP)

@@ -16,14 +16,13 @@ import numpy as np
 
 from dexmpc.models.official import ModelLoadError, official_hand_spec
 from dexmpc.models.p0_hand import hand_spec
-from dexmpc.models.p0_params import ACTUATOR_NAMES
+from dexmpc.models.p0_params import ACTUATOR_NAMES, HandParams
 
 HandModel = Literal["ours", "official"]
 
 BALL_RADIUS = 0.0325  # 6.5 cm diameter
 BALL_MASS = 0.050
-FLOOR_DEPTH = 0.25
-ATTACH_PREFIX = "hand/"  # floor this far below the hand's origin
+FLOOR_DEPTH = 0.25  # floor this far below the hand's origin
 
 
 @dataclass(frozen=True)
@@ -34,6 +33,7 @@ class SceneOptions:
     timestep: float = 0.01
     ball_radius: float = BALL_RADIUS
     ball_mass: float = BALL_MASS
+    hand_params: HandParams | None = None  # our model's dimensions (None: the P0 defaults)
 
 
 @dataclass
@@ -67,6 +67,36 @@ class Scene:
         self.place_ball(data, rng)
         mujoco.mj_forward(self.model, data)
 
+    def set_hand_pose(self, data: mujoco.MjData, pose: np.ndarray) -> None:
+        """Put the hand at an actuator-space pose with every tendon constraint satisfied.
+
+        Sets each actuated joint, then walks the two-joint fixed tendons (c1 q1 + c2 q2 = 0: the
+        rolling-joint twins and the DIP couplings) until every coupled joint follows.
+        """
+        m = self.model
+        known: set[int] = set()
+        for act, value in enumerate(pose):
+            joint = int(m.actuator_trnid[act, 0])
+            data.qpos[m.jnt_qposadr[joint]] = value
+            known.add(joint)
+        pairs = []
+        for t in range(m.ntendon):
+            adr, num = m.tendon_adr[t], m.tendon_num[t]
+            if num == 2 and all(m.wrap_type[adr + i] == mujoco.mjtWrap.mjWRAP_JOINT for i in range(2)):
+                pairs.append(
+                    ((int(m.wrap_objid[adr]), m.wrap_prm[adr]), (int(m.wrap_objid[adr + 1]), m.wrap_prm[adr + 1]))
+                )
+        changed = True
+        while changed:
+            changed = False
+            for (j1, c1), (j2, c2) in pairs:
+                for (src, cs), (dst, cd) in (((j1, c1), (j2, c2)), ((j2, c2), (j1, c1))):
+                    if src in known and dst not in known:
+                        data.qpos[m.jnt_qposadr[dst]] = -cs / cd * data.qpos[m.jnt_qposadr[src]]
+                        known.add(dst)
+                        changed = True
+        data.ctrl[:] = pose
+
     def place_ball(self, data: mujoco.MjData, rng: np.random.Generator | None = None) -> None:
         """Put the ball at rest on the palm's optimal point (with a small random offset if rng)."""
         pos = self.ball_rest_pos.copy()
@@ -93,7 +123,7 @@ def build_scene(options: SceneOptions | None = None) -> Scene:
     """Compile the ball scene for the chosen hand model."""
     options = options or SceneOptions()
     if options.hand == "ours":
-        hand = hand_spec()
+        hand = hand_spec(options.hand_params)
     elif options.hand == "official":
         if not options.model_path:
             raise ModelLoadError("--model official needs --model-path PATH to faive_hand.xml")
@@ -205,7 +235,9 @@ def _add_sensors(spec: mujoco.MjSpec) -> None:
     for name in ACTUATOR_NAMES:
         spec.add_sensor(name=f"q_{name}", type=S.mjSENS_ACTUATORPOS, objtype=mujoco.mjtObj.mjOBJ_ACTUATOR, objname=name)
     for name in ACTUATOR_NAMES:
-        spec.add_sensor(name=f"qd_{name}", type=S.mjSENS_ACTUATORVEL, objtype=mujoco.mjtObj.mjOBJ_ACTUATOR, objname=name)
+        spec.add_sensor(
+            name=f"qd_{name}", type=S.mjSENS_ACTUATORVEL, objtype=mujoco.mjtObj.mjOBJ_ACTUATOR, objname=name
+        )
 
 
 def _sensor_slices(model: mujoco.MjModel) -> dict[str, slice]:

@@ -60,13 +60,25 @@ class PredictiveSampling:
         self.dt = backend.model.opt.timestep
         self.span = config.horizon * self.dt
         self.rng = np.random.default_rng(seed)
-        self.knot_times = np.zeros(config.num_knots)
-        self.knots = np.zeros((config.num_knots, self.low.size))
+        # (knot times (S,), knot values (S, nu)), swapped as one object so a thread reading the
+        # action never sees new times with old values
+        self.nominal: tuple[np.ndarray, np.ndarray] = (
+            np.zeros(config.num_knots),
+            np.zeros((config.num_knots, self.low.size)),
+        )
+
+    @property
+    def knot_times(self) -> np.ndarray:
+        return self.nominal[0]
+
+    @property
+    def knots(self) -> np.ndarray:
+        return self.nominal[1]
 
     def reset(self, ctrl: np.ndarray, time: float = 0.0) -> None:
         """Nominal = hold `ctrl` over the whole horizon starting at `time`."""
-        self.knot_times = self._knot_times(time)
-        self.knots = np.tile(np.clip(ctrl, self.low, self.high), (self.config.num_knots, 1))
+        knots = np.tile(np.clip(ctrl, self.low, self.high), (self.config.num_knots, 1))
+        self.nominal = (self._knot_times(time), knots)
 
     def _knot_times(self, now: float) -> np.ndarray:
         s = self.config.num_knots
@@ -74,13 +86,15 @@ class PredictiveSampling:
 
     def action(self, time: float) -> np.ndarray:
         """The nominal's control at `time`."""
-        return spline.evaluate(self.knot_times, self.knots[None], np.array([time]), self.config.order)[0, 0]
+        knot_times, knots = self.nominal
+        return spline.evaluate(knot_times, knots[None], np.array([time]), self.config.order)[0, 0]
 
     def sample(self, now: float) -> tuple[np.ndarray, np.ndarray]:
         """Re-timed knot times (S,) and candidate knots (K, S, nu); candidate 0 is the nominal."""
         cfg = self.config
         times = self._knot_times(now)
-        nominal = spline.evaluate(self.knot_times, self.knots[None], times, cfg.order)[0]
+        knot_times, knots = self.nominal
+        nominal = spline.evaluate(knot_times, knots[None], times, cfg.order)[0]
         noise = self.rng.standard_normal((cfg.num_samples - 1, cfg.num_knots, self.low.size))
         candidates = np.concatenate([nominal[None], nominal[None] + noise * self.noise_scale])
         np.clip(candidates, self.low, self.high, out=candidates)
@@ -98,8 +112,6 @@ class PredictiveSampling:
         bad = ~np.isfinite(costs) | ~np.all(np.abs(states[..., 1:]) < DIVERGED_STATE, axis=(1, 2))
         costs[bad] = np.inf
         best = int(np.argmin(costs))
-        if np.isfinite(costs[best]):
-            self.knot_times, self.knots = times, candidates[best]
-        else:  # everything diverged: keep the re-timed nominal
-            self.knot_times, self.knots = times, candidates[0]
+        # if everything diverged, keep the re-timed nominal
+        self.nominal = (times, candidates[best] if np.isfinite(costs[best]) else candidates[0])
         return PlanResult(costs=costs, best=best, best_sensordata=sensordata[best].copy())

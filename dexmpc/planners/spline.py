@@ -46,9 +46,4 @@ def evaluate(knot_times: np.ndarray, knots: np.ndarray, times: np.ndarray, order
     h = (t1 - t0)[:, None]
     m0, m1 = slopes[..., i, :], slopes[..., i + 1, :]
     u2, u3 = u * u, u * u * u
-    return (
-        (2 * u3 - 3 * u2 + 1) * p0
-        + (u3 - 2 * u2 + u) * h * m0
-        + (-2 * u3 + 3 * u2) * p1
-        + (u3 - u2) * h * m1
-    )
+    return (2 * u3 - 3 * u2 + 1) * p0 + (u3 - 2 * u2 + u) * h * m0 + (-2 * u3 + 3 * u2) * p1 + (u3 - u2) * h * m1

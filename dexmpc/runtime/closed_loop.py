@@ -60,11 +60,7 @@ class ClosedLoop:
     def reset(self) -> None:
         self.scene.reset(self.plant, self.rng)
         ctrl = self.task.initial_ctrl()
-        self.plant.ctrl[:] = ctrl
-        # start with the hand already in the hold pose
-        for act, value in zip(range(self.plant_model.nu), ctrl):
-            qadr = self.plant_model.jnt_qposadr[self.plant_model.actuator_trnid[act, 0]]
-            self.plant.qpos[qadr] = value
+        self.scene.set_hand_pose(self.plant, ctrl)  # start with the hand already in its pose
         mujoco.mj_forward(self.plant_model, self.plant)
         self.planner.reset(ctrl, self.plant.time)
         self.log = EpisodeLog()
@@ -93,7 +89,7 @@ class ClosedLoop:
         """One planner iteration per 1/30 s of simulated time."""
         self.reset()
         period = 1.0 / CONTROL_HZ
-        steps = int(round(duration * CONTROL_HZ))
+        steps = round(duration * CONTROL_HZ)
         start = wallclock.perf_counter()
         plan_times = []
         for k in range(steps):
@@ -117,7 +113,11 @@ class ClosedLoop:
         self.reset()
         lock = threading.Lock()
         stop = threading.Event()
-        shared = {"state": get_state(self.plant_model, self.plant), "time": 0.0, "sensors": self.plant.sensordata.copy()}
+        shared = {
+            "state": get_state(self.plant_model, self.plant),
+            "time": 0.0,
+            "sensors": self.plant.sensordata.copy(),
+        }
         iterations = [0]
         plan_times: list[float] = []
         breakdowns: list[dict[str, float]] = [{}]

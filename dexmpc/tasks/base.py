@@ -11,7 +11,7 @@ from dexmpc.cost.objective import Objective
 from dexmpc.cost.residuals import Targets
 from dexmpc.cost.weights import CostConfig
 from dexmpc.models.p0_params import ACTUATOR_NAMES
-from dexmpc.models.scene import Scene
+from dexmpc.models.scene import FLOOR_DEPTH, Scene
 from dexmpc.planners.predictive_sampling import PlannerConfig
 
 # A relaxed cupped hand that cradles the ball on a palm tilted fingertips-down (rad, per actuator).
@@ -50,7 +50,7 @@ class Task(ABC):
     def initial_ctrl(self) -> np.ndarray:
         return np.clip(HOLD_POSE, self.scene.ctrl_low, self.scene.ctrl_high)
 
-    def update_targets(self, sensordata: np.ndarray, time: float) -> None:
+    def update_targets(self, sensordata: np.ndarray, time: float) -> None:  # noqa: B027 (optional hook)
         """Called once per control step with the plant's sensors, before planning."""
 
     def is_dropped(self, sensordata: np.ndarray) -> bool:
@@ -59,7 +59,7 @@ class Task(ABC):
         r = self.scene.options.ball_radius
         rel = self.scene.sensor(sensordata, "ball_pos")
         world_z = self.scene.sensor(sensordata, "ball_world_pos")[2]
-        floor_z = -0.25 + r + 0.005
+        floor_z = -FLOOR_DEPTH + r + 0.005
         return bool(rel[2] < -r or np.linalg.norm(rel) > 0.12 or world_z < floor_z)
 
     @abstractmethod

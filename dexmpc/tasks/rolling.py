@@ -15,9 +15,7 @@ from dexmpc.planners.predictive_sampling import PlannerConfig
 from dexmpc.tasks.base import EpisodeLog, Task, TaskError
 
 AXES: dict[str, np.ndarray] = {
-    f"{sign}{name}": s * np.eye(3)[i]
-    for i, name in enumerate("xyz")
-    for sign, s in (("+", 1.0), ("-", -1.0))
+    f"{sign}{name}": s * np.eye(3)[i] for i, name in enumerate("xyz") for sign, s in (("+", 1.0), ("-", -1.0))
 }
 
 LEAD_ANGLE = np.deg2rad(60.0)

@@ -1,0 +1,1 @@
+"""The `dexmpc` command line (see dexmpc.cli.main)."""

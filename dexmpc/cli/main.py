@@ -1,0 +1,381 @@
+"""The `dexmpc` command.
+
+    dexmpc run TASK [--axis -y] [--duration 120] [--seed 0] [--json out.json] [--video out.mp4]
+                    [--viewer] [--realtime] [--model ours|official] [--model-path PATH] [--weights FILE]
+    dexmpc bench planner [--json out.json] [--ks 10,32,64] [--horizon 25] [--iterations 60]
+
+User errors print one line ``dexmpc: error: ...`` to stderr and exit with 2; Ctrl-C exits with 130
+after writing the JSON of the part that ran (when --json was given).
+"""
+
+from __future__ import annotations
+
+import os
+
+# MuJoCo picks its GL backend when first imported: headless EGL unless the user chose otherwise.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import argparse
+import math
+import sys
+import warnings
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from dexmpc.cost.weights import ConfigError
+from dexmpc.models.official import ModelLoadError
+from dexmpc.planners.predictive_sampling import PlannerConfig
+from dexmpc.runtime.episode import EpisodeInterrupted, check_output_path, run_task, write_json
+from dexmpc.tasks.base import TaskError
+from dexmpc.tasks.registry import task_names
+
+PROG = "dexmpc"
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+K_LIMITS = (
+    PlannerConfig.model_fields["num_samples"].metadata[0].ge,
+    PlannerConfig.model_fields["num_samples"].metadata[1].le,
+)
+HORIZON_LIMITS = (
+    PlannerConfig.model_fields["horizon"].metadata[0].ge,
+    PlannerConfig.model_fields["horizon"].metadata[1].le,
+)
+
+
+class UsageError(Exception):
+    """A command-line error; the message is one line."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise UsageError(f"{message} (see '{self.prog} --help')")
+
+
+# --- argument types -------------------------------------------------------------------------
+
+
+def _duration(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive, finite number of seconds (got {text!r})")
+    return value
+
+
+def _non_negative_seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number of seconds >= 0 (got {text!r})")
+    return value
+
+
+def _int_in(low: int, high: int | None = None):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if value < low or (high is not None and value > high):
+            bounds = f">= {low}" if high is None else f"between {low} and {high}"
+            raise argparse.ArgumentTypeError(f"must be {bounds} (got {value})")
+        return value
+
+    return parse
+
+
+def _ks(text: str) -> list[int]:
+    parse = _int_in(*K_LIMITS)
+    parts = [p.strip() for p in text.split(",") if p.strip()]
+    if not parts:
+        raise argparse.ArgumentTypeError("give at least one K, e.g. 10,32,64")
+    return [parse(p) for p in parts]
+
+
+def _join_axis(argv: Sequence[str]) -> list[str]:
+    """`--axis -y` -> `--axis=-y`: argparse would take `-y` for an option and report a missing value."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        token = argv[i]
+        if token == "--":
+            out.extend(argv[i:])
+            break
+        if token == "--axis" and i + 1 < len(argv) and not argv[i + 1].startswith("--"):
+            out.append(f"--axis={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(token)
+        i += 1
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog=PROG,
+        description="Sampling-based MPC for in-hand manipulation on the Faive Hand P0.",
+        allow_abbrev=False,
+    )
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    run = commands.add_parser(
+        "run",
+        help="run a task in closed loop and report its metrics",
+        description="Run a task in closed loop (lock-step by default) and print its metrics.",
+        allow_abbrev=False,
+    )
+    run.add_argument("task", metavar="TASK", help=f"task name: {', '.join(task_names())}")
+    run.add_argument("--axis", help="rolling axis in the hand frame: +x -x +y -y +z -z (default: the task's, -y)")
+    run.add_argument("--duration", type=_duration, default=120.0, help="simulated seconds (default: 120)")
+    run.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    run.add_argument("--json", metavar="PATH", help="write the result (metrics, config, timing) as JSON")
+    run.add_argument("--video", metavar="PATH", help="record an MP4 of the side camera (30 fps)")
+    run.add_argument("--viewer", action="store_true", help="show the run in the MuJoCo viewer (needs a display)")
+    run.add_argument("--realtime", action="store_true", help="planner on the wall clock instead of lock-step")
+    run.add_argument(
+        "--model",
+        choices=("ours", "official"),
+        help="hand model (default: ours; official when --model-path is given)",
+    )
+    run.add_argument("--model-path", metavar="PATH", help="the official P0 MJCF (faive_hand.xml)")
+    run.add_argument("--weights", metavar="FILE", help="weights TOML merged over the task's defaults")
+    run.add_argument("--nthread", type=_int_in(1), help="rollout threads (default: CPU count)")
+    run.set_defaults(func=_cmd_run)
+
+    bench = commands.add_parser(
+        "bench",
+        help="benchmarks",
+        description="Benchmarks.",
+        allow_abbrev=False,
+    )
+    benches = bench.add_subparsers(dest="bench", metavar="BENCH", required=True)
+    planner = benches.add_parser(
+        "planner",
+        help="planner iteration vs. raw rollout time, and the largest K at 30 Hz",
+        description=(
+            "Time Predictive Sampling iterations and raw rollouts on the rolling scene for each K, "
+            "find the largest K whose iteration fits 1/30 s, and the lock-step real-time factor."
+        ),
+        allow_abbrev=False,
+    )
+    planner.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    planner.add_argument("--ks", type=_ks, default=[10, 32, 64], help="candidate counts K (default: 10,32,64)")
+    planner.add_argument("--horizon", type=_int_in(*HORIZON_LIMITS), default=25, help="steps T (default: 25)")
+    planner.add_argument("--iterations", type=_int_in(1), default=60, help="timed iterations per K (default: 60)")
+    planner.add_argument("--nthread", type=_int_in(1), help="rollout threads (default: CPU count)")
+    planner.add_argument(
+        "--rtf-duration",
+        type=_non_negative_seconds,
+        default=10.0,
+        help="simulated seconds of the lock-step real-time-factor run; 0 skips it (default: 10)",
+    )
+    planner.add_argument(
+        "--warmup",
+        type=_non_negative_seconds,
+        default=2.0,
+        help="closed-loop seconds before timing, for a realistic state (default: 2)",
+    )
+    planner.set_defaults(func=_cmd_bench_planner)
+    return parser
+
+
+# --- output ---------------------------------------------------------------------------------
+
+
+def _one_line(text: object) -> str:
+    return " ".join(str(text).split())
+
+
+def _error(message: object) -> None:
+    print(f"{PROG}: error: {_one_line(message)}", file=sys.stderr)
+
+
+@contextmanager
+def _one_line_warnings() -> Iterator[None]:
+    """Warnings (video or viewer disabled) as `dexmpc: warning: ...`, one line each."""
+    previous = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None) -> None:
+        print(f"{PROG}: warning: {_one_line(message)}", file=sys.stderr)
+
+    warnings.showwarning = show
+    try:
+        yield
+    finally:
+        warnings.showwarning = previous
+
+
+def _fmt(value: object) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.4g}" if abs(value) < 1e5 else f"{value:.3e}"
+    return str(value)
+
+
+def _print_run(result: dict, console: Console) -> None:
+    cfg = result["config"]
+    options = "  ".join(f"{k}={v}" for k, v in cfg["task_options"].items())
+    console.print(
+        f"[bold]{result['task']}[/bold]  {options}  hand={cfg['scene']['hand']}  mode={cfg['mode']}  "
+        f"seed={cfg['seed']}  duration={cfg['duration_s']:g} s",
+        highlight=False,
+    )
+    table = Table(show_header=True, header_style="bold")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for name, value in result["metrics"].items():
+        table.add_row(name, _fmt(value))
+    table.add_section()
+    for name, value in result["timing"].items():
+        table.add_row(name, _fmt(value))
+    console.print(table)
+
+
+def _print_bench(result: dict, console: Console) -> None:
+    machine = result["machine"]
+    info = Table(title="machine", show_header=False)
+    info.add_column("key")
+    info.add_column("value")
+    for key, value in machine.items():
+        info.add_row(key, _fmt(value))
+    console.print(info)
+
+    rows = Table(title=f"planner iteration vs. raw rollout (T = {result['settings']['horizon']})", header_style="bold")
+    for name in ("K", "iterations", "plan ms", "rollout ms", "overhead ratio", "fits 30 Hz"):
+        rows.add_column(name, justify="right")
+    for row in result["planner"]:
+        rows.add_row(
+            str(row["k"]),
+            str(row["iterations"]),
+            _fmt(row["median_plan_ms"]),
+            _fmt(row["median_rollout_ms"]),
+            _fmt(row["overhead_ratio"]),
+            "yes" if row["fits_30hz"] else "no",
+        )
+    console.print(rows)
+    search = result["max_k_search"]
+    note = " (capped: K_MAX fits)" if search["capped_at_k_max"] else ""
+    if search["resolution"] > 1:
+        note += f" (resolution {search['resolution']})"
+    console.print(f"max K at 30 Hz: [bold]{result['max_k_at_30hz']}[/bold]{note}")
+    lockstep = result.get("lockstep")
+    if lockstep:
+        console.print(
+            f"lock-step rolling, {lockstep['duration_s']:g} s: real-time factor "
+            f"[bold]{_fmt(lockstep['realtime_factor'])}[/bold], median plan {_fmt(lockstep['median_plan_ms'])} ms"
+        )
+
+
+@contextmanager
+def _status(console: Console, message: str) -> Iterator:
+    """A transient spinner on a terminal (yields its update function); nothing otherwise."""
+    if not console.is_terminal:
+        yield lambda _message: None
+        return
+    with console.status(message) as status:
+        yield lambda text: status.update(text)
+
+
+# --- commands -------------------------------------------------------------------------------
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    model = args.model or ("official" if args.model_path else "ours")
+    check_output_path(args.json, "JSON")
+    stderr = Console(stderr=True)
+    progress = Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed:.1f}/{task.total:g} s simulated"),
+        TimeElapsedColumn(),
+        console=stderr,
+        transient=True,
+        disable=not stderr.is_terminal,  # a redirected stderr gets no bar, not even a blank line
+    )
+    interrupted = False
+    with progress:
+        bar = progress.add_task(args.task, total=args.duration)
+        try:
+            result, _log = run_task(
+                args.task,
+                axis=args.axis,
+                duration=args.duration,
+                seed=args.seed,
+                model=model,
+                model_path=args.model_path,
+                weights_path=args.weights,
+                realtime=args.realtime,
+                video_path=args.video,
+                viewer=args.viewer,
+                nthread=args.nthread,
+                on_progress=lambda t, _total: progress.update(bar, completed=t),
+            )
+        except EpisodeInterrupted as stop:
+            result, interrupted = stop.result, True
+    if interrupted:
+        if args.json:
+            write_json(args.json, result)
+        where = f"; partial result in {args.json}" if args.json else ""
+        print(f"{PROG}: interrupted at {result['simulated_s']:.2f} s simulated{where}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    _print_run(result, Console())
+    if args.json:
+        write_json(args.json, result)
+    if result.get("video"):
+        print(f"video: {result['video']}")
+    return 0
+
+
+def _cmd_bench_planner(args: argparse.Namespace) -> int:
+    from dexmpc.runtime.bench import bench_planner
+
+    check_output_path(args.json, "JSON")
+    with _status(Console(stderr=True), "benchmarking") as status:
+        result = bench_planner(
+            ks=args.ks,
+            horizon=args.horizon,
+            iterations=args.iterations,
+            nthread=args.nthread,
+            rtf_duration=args.rtf_duration,
+            warmup_s=args.warmup,
+            on_progress=status,
+        )
+    _print_bench(result, Console())
+    if args.json:
+        write_json(args.json, result)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of `dexmpc`; returns the exit status (0, 2 for user errors, 130 on Ctrl-C)."""
+    argv = _join_axis(sys.argv[1:] if argv is None else list(argv))
+    try:
+        args = build_parser().parse_args(argv)
+    except UsageError as exc:
+        _error(exc)
+        return EXIT_USAGE
+    except SystemExit as exc:  # --help
+        return exc.code if isinstance(exc.code, int) else 0
+    try:
+        with _one_line_warnings():
+            return args.func(args)
+    except (ConfigError, TaskError, ModelLoadError) as exc:
+        _error(exc)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

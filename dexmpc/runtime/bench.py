@@ -1,0 +1,231 @@
+"""Planner benchmark on the rolling scene: iteration cost vs. raw rollouts, and the 30 Hz limit on K.
+
+All timings start from a realistic state: the rolling task's closed loop runs `warmup_s` seconds
+first (ball in the palm, hand near the hold pose, targets updated) and every measurement then
+plans from that plant state. One `RolloutBackend` (one thread pool) serves every measurement, so
+planner iterations and raw rollouts run on the same threads. Planner and rollout calls alternate,
+so a machine whose load changes during the run affects both alike.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import time as wallclock
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from dexmpc.models.scene import SceneOptions, build_scene
+from dexmpc.planners import spline
+from dexmpc.planners.predictive_sampling import PlannerConfig, PredictiveSampling
+from dexmpc.planners.rollout_backend import RolloutBackend, get_state
+from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop
+from dexmpc.runtime.episode import run_task
+from dexmpc.tasks.registry import make_task
+
+K_MAX = 4096  # PlannerConfig's upper bound on num_samples
+BUDGET_S = 1.0 / CONTROL_HZ
+
+Progress = Callable[[str], None]
+
+
+def processor_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.lower().startswith(("model name", "hardware", "cpu model")):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine_info(nthread: int) -> dict:
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        usable = os.cpu_count() or 1
+    try:
+        load = [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        load = None
+    return {
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "processor": processor_name(),
+        "cpu_count": os.cpu_count(),
+        "usable_cpus": usable,
+        "mujoco": mujoco.__version__,
+        "nthread": nthread,
+        "load_average": load,
+    }
+
+
+@dataclass
+class _Measurement:
+    k: int
+    iterations: int
+    plan_s: float
+    rollout_s: float
+
+
+class PlannerBench:
+    """Times PredictiveSampling.iterate and RolloutBackend.run from one warmed-up rolling state."""
+
+    def __init__(self, horizon: int = 25, nthread: int | None = None, warmup_s: float = 2.0, seed: int = 0) -> None:
+        self.scene = build_scene(SceneOptions(hand="ours"))
+        self.task = make_task("rolling", self.scene, None, axis="-y")
+        self.base_config = self.task.planner_defaults.model_copy(update={"horizon": horizon})
+        warm = ClosedLoop(self.task, self.task.planner_defaults, seed=seed, nthread=nthread)
+        try:
+            if warmup_s > 0:
+                warm.run_lockstep(warmup_s)
+            else:
+                warm.reset()
+                self.task.update_targets(warm.plant.sensordata, warm.plant.time)
+            self.state = get_state(warm.plant_model, warm.plant)
+            self.now = float(warm.plant.time)
+            self.ctrl = warm.plant.ctrl.copy()
+        finally:
+            warm.close()
+        self.backend = RolloutBackend(self.scene.model, nthread)
+        self.seed = seed
+
+    @property
+    def nthread(self) -> int:
+        return self.backend.nthread
+
+    def close(self) -> None:
+        self.backend.close()
+
+    def measure(self, k: int, iterations: int, max_seconds: float = 8.0) -> _Measurement:
+        """Median planner iteration and raw rollout time for K candidates (after one warm-up call
+        each); stops early after `max_seconds` if at least 3 iterations ran."""
+        config = self.base_config.model_copy(update={"num_samples": k})
+        planner = PredictiveSampling(config, self.backend, self.scene.ctrl_low, self.scene.ctrl_high, seed=self.seed)
+        planner.reset(self.ctrl, self.now)
+        times, candidates = planner.sample(self.now)
+        steps = self.now + np.arange(config.horizon) * planner.dt
+        controls = np.ascontiguousarray(spline.evaluate(times, candidates, steps, config.order))
+        objective = self.task.objective
+
+        planner.iterate(self.state, self.now, objective)  # allocates the (K, T) buffers
+        self.backend.run(self.state, controls)
+        plan, roll = [], []
+        start = wallclock.perf_counter()
+        for i in range(max(1, iterations)):
+            t0 = wallclock.perf_counter()
+            planner.iterate(self.state, self.now, objective)
+            t1 = wallclock.perf_counter()
+            self.backend.run(self.state, controls)
+            t2 = wallclock.perf_counter()
+            plan.append(t1 - t0)
+            roll.append(t2 - t1)
+            if i >= 2 and wallclock.perf_counter() - start > max_seconds:
+                break
+        return _Measurement(k, len(plan), statistics.median(plan), statistics.median(roll))
+
+    def find_max_k(self, iterations: int = 5, budget_s: float = BUDGET_S, time_limit_s: float = 25.0) -> dict:
+        """Largest K whose median planner iteration fits `budget_s`: doubling from K=1 to the first
+        K that does not fit, then bisection to a resolution of 1 (or as far as `time_limit_s` allows)."""
+        start = wallclock.perf_counter()
+        points: dict[int, float] = {}
+
+        def fits(k: int) -> bool:
+            if k not in points:
+                points[k] = self.measure(k, iterations, max_seconds=2.0).plan_s
+            return points[k] <= budget_s
+
+        lo, hi = 0, None  # lo fits (0: nothing measured fits yet), hi does not
+        k = 1
+        while k <= K_MAX:
+            if fits(k):
+                lo = k
+                k *= 2
+            else:
+                hi = k
+                break
+        capped = hi is None  # K_MAX (a power of 2) fits
+        while hi is not None and hi - lo > 1 and wallclock.perf_counter() - start < time_limit_s:
+            mid = (lo + hi) // 2
+            if fits(mid):
+                lo = mid
+            else:
+                hi = mid
+        return {
+            "max_k": lo,
+            "resolution": 1 if hi is None else hi - lo,
+            "capped_at_k_max": capped,
+            "budget_ms": 1000 * budget_s,
+            "iterations_per_point": iterations,
+            "points": [{"k": k, "median_plan_ms": 1000 * v} for k, v in sorted(points.items())],
+            "search_wall_time_s": wallclock.perf_counter() - start,
+        }
+
+
+def bench_planner(
+    ks: list[int] | tuple[int, ...] = (10, 32, 64),
+    horizon: int = 25,
+    iterations: int = 60,
+    nthread: int | None = None,
+    rtf_duration: float = 10.0,
+    warmup_s: float = 2.0,
+    search_iterations: int = 5,
+    on_progress: Progress | None = None,
+) -> dict:
+    """The whole benchmark as a JSON-serialisable dict (see module docstring)."""
+    say = on_progress or (lambda _msg: None)
+    PlannerConfig(horizon=horizon)  # validates the horizon before anything runs
+    start = wallclock.perf_counter()
+    say(f"warming up: {warmup_s:g} s of the rolling closed loop")
+    bench = PlannerBench(horizon=horizon, nthread=nthread, warmup_s=warmup_s)
+    info = machine_info(bench.nthread)
+    rows = []
+    try:
+        for k in ks:
+            say(f"K={k}: {iterations} planner iterations and rollouts")
+            m = bench.measure(k, iterations)
+            rows.append(
+                {
+                    "k": k,
+                    "horizon": horizon,
+                    "iterations": m.iterations,
+                    "median_plan_ms": 1000 * m.plan_s,
+                    "median_rollout_ms": 1000 * m.rollout_s,
+                    "overhead_ratio": m.plan_s / m.rollout_s if m.rollout_s > 0 else None,
+                    "fits_30hz": m.plan_s <= BUDGET_S,
+                }
+            )
+        say("searching the largest K that fits 1/30 s")
+        search = bench.find_max_k(iterations=search_iterations)
+    finally:
+        bench.close()
+
+    lockstep = None
+    if rtf_duration > 0:
+        say(f"lock-step rolling task for {rtf_duration:g} s")
+        result, _ = run_task("rolling", axis="-y", duration=rtf_duration, seed=0, nthread=nthread)
+        lockstep = {"duration_s": rtf_duration, **result["timing"], "metrics": result["metrics"]}
+    info["load_average_end"] = machine_info(bench.nthread)["load_average"]
+    return {
+        "machine": info,
+        "settings": {
+            "task": "rolling",
+            "model": "ours",
+            "axis": "-y",
+            "ks": list(ks),
+            "horizon": horizon,
+            "iterations": iterations,
+            "warmup_s": warmup_s,
+            "planner": bench.base_config.model_dump(),
+        },
+        "planner": rows,
+        "max_k_at_30hz": search["max_k"],
+        "max_k_search": search,
+        "lockstep": lockstep,
+        "bench_wall_time_s": wallclock.perf_counter() - start,
+    }

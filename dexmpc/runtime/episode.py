@@ -1,0 +1,257 @@
+"""One episode of a task, end to end: scene, weights, closed loop, optional video/viewer, result.
+
+`run_task` returns ``(result, log)``: ``result`` is a JSON-serialisable dict (see `run_task`) and
+``log`` the `EpisodeLog` (plant sensors and per-term costs at every control step) for plotting.
+If the run is interrupted (Ctrl-C), it raises `EpisodeInterrupted`, which carries the same pair
+for the part that ran (``result["interrupted"]`` is True there).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time as wallclock
+import warnings
+from collections.abc import Callable
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+from pydantic import BaseModel
+
+from dexmpc.cost.weights import ConfigError, load_cost_config
+from dexmpc.models.scene import Scene, SceneOptions, build_scene
+from dexmpc.runtime.closed_loop import ClosedLoop
+from dexmpc.tasks.base import EpisodeLog
+from dexmpc.tasks.registry import get_task_class, make_task
+
+# on_progress(simulated seconds so far, total simulated seconds)
+ProgressCallback = Callable[[float, float], None]
+
+
+class EpisodeInterrupted(Exception):  # not an error: the user stopped the run
+    """The run was stopped (Ctrl-C); `result` and `log` cover the part that ran."""
+
+    def __init__(self, result: dict, log: EpisodeLog) -> None:
+        super().__init__("episode interrupted")
+        self.result = result
+        self.log = log
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Plain JSON types: tuples/arrays -> lists, numpy scalars -> float/int, NaN/inf -> None."""
+    if isinstance(obj, BaseModel):
+        obj = obj.model_dump()
+    elif is_dataclass(obj) and not isinstance(obj, type):
+        obj = asdict(obj)
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple | np.ndarray):
+        return [to_jsonable(v) for v in (obj.tolist() if isinstance(obj, np.ndarray) else obj)]
+    if isinstance(obj, bool | np.bool_):
+        return bool(obj)
+    if isinstance(obj, int | np.integer):
+        return int(obj)
+    if isinstance(obj, float | np.floating):
+        value = float(obj)
+        return value if math.isfinite(value) else None
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def write_json(path: str | Path, data: dict) -> Path:
+    """Write `data` (made JSON-safe) to `path`, indented; ConfigError if it cannot be written."""
+    path = Path(path)
+    try:
+        path.write_text(json.dumps(to_jsonable(data), indent=2, allow_nan=False) + "\n")
+    except OSError as exc:
+        raise ConfigError(f"cannot write {path}: {exc.strerror or exc}") from None
+    return path
+
+
+def check_output_path(path: str | Path | None, what: str) -> None:
+    """Fail before a long run, not after it, when an output's folder does not exist."""
+    if path is None:
+        return
+    parent = Path(path).expanduser().resolve().parent
+    if not parent.is_dir():
+        raise ConfigError(f"cannot write {what} {path}: folder {parent} does not exist")
+    if Path(path).is_dir():
+        raise ConfigError(f"cannot write {what} {path}: it is a folder")
+
+
+def scene_config(scene: Scene) -> dict:
+    opts = scene.options
+    out = {
+        "hand": opts.hand,
+        "tilt_deg": float(opts.tilt_deg),
+        "timestep": float(opts.timestep),
+        "ball_radius": float(opts.ball_radius),
+    }
+    if opts.model_path:
+        out["model_path"] = str(Path(opts.model_path).expanduser().resolve())
+    return out
+
+
+def open_viewer(model: mujoco.MjModel, data: mujoco.MjData) -> Any | None:
+    """A passive MuJoCo viewer on `data`, or None (with a RuntimeWarning) if none can open.
+
+    GLFW is initialised here first: when it cannot be (no display), the viewer's own thread
+    would otherwise end the process.
+    """
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        warnings.warn("viewer disabled: no display (DISPLAY is not set); continuing without it", RuntimeWarning, 2)
+        return None
+    try:
+        import glfw
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            if not glfw.init():
+                raise RuntimeError("GLFW could not be initialised")
+        import mujoco.viewer
+
+        return mujoco.viewer.launch_passive(model, data)
+    except Exception as exc:  # any failure only disables the viewer
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        warnings.warn(f"viewer disabled: {reason}; continuing without it", RuntimeWarning, 2)
+        return None
+
+
+def run_task(
+    task_name: str,
+    *,
+    axis: str | None,
+    duration: float,
+    seed: int,
+    model: str = "ours",
+    model_path: str | None = None,
+    weights_path: str | Path | None = None,
+    realtime: bool = False,
+    video_path: str | Path | None = None,
+    viewer: bool = False,
+    nthread: int | None = None,
+    on_progress: ProgressCallback | None = None,
+) -> tuple[dict, EpisodeLog]:
+    """Run `task_name` for `duration` simulated seconds; return ``(result, log)``.
+
+    axis: the task's ``axis`` option (None: the task's default; tasks without an axis reject it).
+    weights_path: a weights TOML merged over the task's default cost.
+    realtime: planner in a thread on the wall clock instead of one iteration per control step.
+    video_path: an MP4 of the "side" camera, one frame per control step (30 fps).
+    viewer: also show the plant in a passive MuJoCo viewer, if one can open.
+
+    ``result`` = {"task", "metrics", "config": {"task", "task_options", "planner", "cost", "scene",
+    "seed", "duration_s", "mode"}, "timing": {"wall_time_s", "realtime_factor", "median_plan_ms",
+    "planner_iterations"}, "video", "interrupted", "simulated_s"}, JSON-serialisable.
+
+    Raises TaskError, ConfigError or ModelLoadError (one-line messages) for bad inputs and
+    EpisodeInterrupted on Ctrl-C.
+    """
+    cls = get_task_class(task_name)  # bad names fail before anything is built
+    if not isinstance(duration, int | float) or not math.isfinite(duration) or duration <= 0:
+        raise ConfigError(f"duration must be a positive, finite number of seconds (got {duration})")
+    if model != "official" and model_path:
+        raise ConfigError("a model path is only used with the official model (--model official)")
+    check_output_path(video_path, "video")
+    cost = load_cost_config(weights_path, cls.default_cost) if weights_path else cls.default_cost
+
+    scene = build_scene(SceneOptions(hand=model, model_path=model_path))  # type: ignore[arg-type]
+    options = {} if axis is None else {"axis": axis}
+    task = make_task(task_name, scene, cost, **options)
+    planner_config = task.planner_defaults
+    config = {
+        "task": task_name,
+        "task_options": task.describe(),
+        "planner": planner_config.model_dump(),
+        "cost": task.cost.model_dump(),
+        "scene": scene_config(scene),
+        "seed": int(seed),
+        "duration_s": float(duration),
+        "mode": "realtime" if realtime else "lockstep",
+    }
+
+    loop = ClosedLoop(task, planner_config, seed=seed, nthread=nthread)
+    recorder = None
+    handle = None
+    if video_path is not None:
+        from dexmpc.media.video import VideoRecorder
+
+        recorder = VideoRecorder(scene.model, video_path, camera="side")
+        if not recorder.available:
+            recorder.close()
+            recorder = None
+    if viewer:
+        handle = open_viewer(scene.model, loop.plant)
+
+    def on_step(data: mujoco.MjData, _t: float) -> None:
+        nonlocal handle
+        if recorder is not None:
+            recorder.capture(data)
+        if handle is not None:
+            if handle.is_running():
+                handle.sync()
+            else:  # the user closed the window: go on without it
+                handle = None
+        if on_progress is not None:
+            on_progress(min(float(data.time), duration), duration)
+
+    start = wallclock.perf_counter()
+    episode = None
+    try:
+        run = loop.run_realtime if realtime else loop.run_lockstep
+        episode = run(duration, on_step=on_step)
+    except KeyboardInterrupt:
+        pass  # report the part that ran, below
+    finally:
+        wall = wallclock.perf_counter() - start
+        video = recorder.close() if recorder is not None else None
+        if handle is not None:
+            handle.close()
+        loop.close()
+
+    if episode is None:
+        elapsed = float(loop.plant.time)
+        metrics = task.metrics(loop.log, elapsed) if loop.log.times else {}
+        # lock-step plans once per logged control step; a real-time run's count died with the loop
+        timing = _timing(elapsed, wall, [], None if realtime else len(loop.log.times))
+        result = _result(task_name, metrics, config, timing, video, elapsed, interrupted=True)
+        raise EpisodeInterrupted(to_jsonable(result), loop.log)
+    timing = _timing(duration, episode.wall_time_s, episode.plan_times_s, episode.planner_iterations)
+    result = _result(task_name, episode.metrics, config, timing, video, float(duration), interrupted=False)
+    return to_jsonable(result), episode.log
+
+
+def _timing(simulated: float, wall: float, plan_times: list[float], iterations: int | None) -> dict:
+    return {
+        "wall_time_s": wall,
+        "realtime_factor": simulated / wall if wall > 0 else None,
+        "median_plan_ms": 1000.0 * float(np.median(plan_times)) if plan_times else None,
+        "planner_iterations": iterations,
+    }
+
+
+def _result(
+    task: str,
+    metrics: dict,
+    config: dict,
+    timing: dict,
+    video: Path | None,
+    simulated: float,
+    *,
+    interrupted: bool,
+) -> dict:
+    return {
+        "task": task,
+        "metrics": metrics,
+        "config": config,
+        "timing": timing,
+        "video": str(video) if video is not None else None,
+        "simulated_s": simulated,
+        "interrupted": interrupted,
+    }

@@ -1,0 +1,47 @@
+"""Shared fixtures. MUJOCO_GL must be set before anything imports mujoco."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+OFFICIAL_MODEL = Path("models") / "faive_hand_p0" / "faive_hand.xml"
+
+
+@pytest.fixture(scope="session")
+def repo_root() -> Path:
+    return REPO_ROOT
+
+
+@pytest.fixture(scope="session")
+def shared_dir() -> Path:
+    """The shared folder beside the repo: $DEXMPC_SHARED if set and present, else ../shared.
+
+    The path may not exist (dexmpc does not ship it); fixtures that need a file in it skip.
+    """
+    candidates = []
+    if os.environ.get("DEXMPC_SHARED"):
+        candidates.append(Path(os.environ["DEXMPC_SHARED"]).expanduser())
+    candidates.append(REPO_ROOT.parent / "shared")
+    for path in candidates:
+        if path.is_dir():
+            return path.resolve()
+    return candidates[0]
+
+
+@pytest.fixture(scope="session")
+def official_model_path(shared_dir: Path) -> Path:
+    """The authors' P0 MJCF; skips the test when it is not there."""
+    path = shared_dir / OFFICIAL_MODEL
+    if not path.is_file():
+        pytest.skip(
+            f"official P0 MJCF not found at {path}: these tests need ../shared/models/faive_hand_p0 "
+            "(not shipped with dexmpc)"
+        )
+    return path

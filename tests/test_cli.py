@@ -1,0 +1,237 @@
+"""The `dexmpc` command line: results, argument parsing, one-line errors with exit code 2, Ctrl-C."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from dexmpc.cli.main import _join_axis, build_parser, main
+from dexmpc.models.scene import build_scene
+from dexmpc.runtime.closed_loop import ClosedLoop
+from dexmpc.runtime.episode import run_task
+from dexmpc.tasks.base import TaskError
+from dexmpc.tasks.registry import TASKS, make_task
+from dexmpc.tasks.rolling import RollingTask
+
+REPO = Path(__file__).resolve().parents[1]
+RESULT_KEYS = {"task", "metrics", "config", "timing"}
+CONFIG_KEYS = {"task", "task_options", "planner", "cost", "scene", "seed", "duration_s", "mode"}
+TIMING_KEYS = {"wall_time_s", "realtime_factor", "median_plan_ms", "planner_iterations"}
+
+
+def one_error_line(err: str) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("dexmpc: error: "), err
+    return lines[0]
+
+
+def run_cli(subprocess_argv: list[str], **kwargs) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(REPO), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    code = "from dexmpc.cli.main import main; raise SystemExit(main())"
+    return subprocess.run(
+        [sys.executable, "-c", code, *subprocess_argv],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+        **kwargs,
+    )
+
+
+# --- results --------------------------------------------------------------------------------
+
+
+def test_run_writes_json(tmp_path, capsys):
+    out = tmp_path / "out.json"
+    assert main(["run", "rolling", "--axis", "-y", "--duration", "1", "--seed", "3", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert RESULT_KEYS <= set(result)
+    assert CONFIG_KEYS <= set(result["config"])
+    assert TIMING_KEYS <= set(result["timing"])
+    assert set(result["config"]["scene"]) >= {"hand", "tilt_deg", "timestep", "ball_radius"}
+    assert result["task"] == "rolling"
+    assert result["config"]["task_options"]["axis"] == "-y"
+    assert result["config"]["mode"] == "lockstep"
+    assert result["config"]["seed"] == 3
+    assert result["config"]["duration_s"] == 1.0
+    assert result["config"]["cost"]["weights"]["in_hand"] == [1000.0, 1000.0, 1000.0]
+    assert result["config"]["planner"]["num_samples"] == RollingTask.planner_defaults.num_samples
+    assert result["timing"]["planner_iterations"] == 30
+    assert result["metrics"]["duration_s"] == 1.0
+    assert "rotational_velocity_rad_s" in capsys.readouterr().out
+
+
+def test_run_task_returns_log_and_plain_json():
+    result, log = run_task("rolling", axis="+x", duration=0.3, seed=0)
+    json.dumps(result, allow_nan=False)  # plain types only
+    assert len(log.times) == 9 and len(log.sensordata) == 9
+    assert result["config"]["task_options"]["axis"] == "+x"
+
+
+def test_weights_file_applies(tmp_path):
+    weights = tmp_path / "w.toml"
+    weights.write_text("orientation = 5.0\nin_hand = [1, 2, 3]\n")
+    out = tmp_path / "out.json"
+    assert main(["run", "rolling", "--duration", "0.2", "--weights", str(weights), "--json", str(out)]) == 0
+    cost = json.loads(out.read_text())["config"]["cost"]["weights"]
+    assert cost["orientation"] == 5.0 and cost["in_hand"] == [1.0, 2.0, 3.0]
+    assert cost["hold_ball"] == 10.0  # the task's default, untouched
+
+
+def test_video_and_viewer_without_display(tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    video = tmp_path / "run.mp4"
+    assert main(["run", "rolling", "--duration", "0.3", "--video", str(video), "--viewer"]) == 0
+    err = capsys.readouterr().err
+    warnings = [line for line in err.splitlines() if line.startswith("dexmpc: warning: ")]
+    assert any("viewer disabled" in line for line in warnings), err
+    assert video.is_file() or any("video disabled" in line for line in warnings), err
+
+
+def test_ctrl_c_writes_partial_json(tmp_path, monkeypatch, capsys):
+    plan = ClosedLoop._plan
+    calls = [0]
+
+    def interrupting_plan(self):
+        calls[0] += 1
+        if calls[0] > 6:
+            raise KeyboardInterrupt
+        return plan(self)
+
+    monkeypatch.setattr(ClosedLoop, "_plan", interrupting_plan)
+    out = tmp_path / "partial.json"
+    assert main(["run", "rolling", "--duration", "60", "--json", str(out)]) == 130
+    result = json.loads(out.read_text())
+    assert result["interrupted"] is True
+    assert result["simulated_s"] == pytest.approx(6 / 30)
+    assert result["metrics"]["drops"] == 0.0
+    assert "interrupted" in capsys.readouterr().err
+
+
+# --- parsing --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("argv", "axis"),
+    [
+        (["--axis", "-y"], "-y"),
+        (["--axis=-y"], "-y"),
+        (["--axis", "y"], "y"),
+        (["--axis", "+z"], "+z"),
+        ([], None),
+    ],
+)
+def test_axis_parsing(argv, axis):
+    args = build_parser().parse_args(_join_axis(["run", "rolling", *argv, "--duration", "2"]))
+    assert args.axis == axis
+    assert args.duration == 2.0
+
+
+def test_plain_axis_means_positive():
+    assert RollingTask(build_scene(), None, "y").axis_name == "+y"
+
+
+# --- user errors: one line, exit code 2 -----------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("argv", "fragment"),
+    [
+        (["run", "juggling"], "rolling"),  # the valid names are listed
+        (["run", "rolling", "--axis", "-q"], "unknown axis"),
+        (["run", "rolling", "--axis", "w"], "unknown axis"),
+        (["run", "rolling", "--duration", "0"], "--duration"),
+        (["run", "rolling", "--duration", "-3"], "--duration"),
+        (["run", "rolling", "--duration", "nan"], "--duration"),
+        (["run", "rolling", "--duration", "inf"], "--duration"),
+        (["run", "rolling", "--model", "official"], "--model-path"),
+        (["run", "rolling", "--model", "official", "--model-path", "/no/such/faive_hand.xml"], "not found"),
+        (["run", "rolling", "--model", "nope"], "--model"),
+        (["run", "rolling", "--json", "/no/such/dir/out.json"], "does not exist"),
+        (["run"], "TASK"),
+        ([], "COMMAND"),
+        (["bench", "planner", "--ks", "4,x"], "--ks"),
+        (["bench", "planner", "--ks", "0"], "--ks"),
+    ],
+)
+def test_user_errors(argv, fragment, capsys):
+    assert main(argv) == 2
+    assert fragment in one_error_line(capsys.readouterr().err)
+
+
+@pytest.mark.parametrize(
+    ("content", "fragment"),
+    [
+        ("in_hand = [nan, 1.0, 1.0]\n", "finite"),
+        ("orientation = nan\n", "finite"),
+        ("in_hand = [-1.0, 1.0, 1.0]\n", ">= 0"),
+        ("spin = 3.0\n", "unknown key"),
+        ("in_hand = [1, 2\n", "not valid TOML"),
+    ],
+)
+def test_bad_weights_files(tmp_path, capsys, content, fragment):
+    weights = tmp_path / "w.toml"
+    weights.write_text(content)
+    assert main(["run", "rolling", "--duration", "1", "--weights", str(weights)]) == 2
+    assert fragment in one_error_line(capsys.readouterr().err)
+
+
+def test_missing_weights_file(tmp_path, capsys):
+    assert main(["run", "rolling", "--weights", str(tmp_path / "missing.toml")]) == 2
+    assert "not found" in one_error_line(capsys.readouterr().err)
+
+
+def test_registry():
+    assert TASKS["rolling"] is RollingTask
+    scene = build_scene()
+    with pytest.raises(TaskError, match="choose from rolling"):
+        make_task("nope", scene)
+    with pytest.raises(TaskError, match="does not take"):
+        make_task("rolling", scene, None, speed=2.0)
+    assert make_task("rolling", scene, None, axis="-x").axis_name == "-x"
+
+
+def test_real_exit_codes_in_subprocess(tmp_path):
+    bad = run_cli(["run", "juggling", "--axis", "-y"])
+    assert bad.returncode == 2
+    assert "unknown task 'juggling'" in one_error_line(bad.stderr)
+    assert "Traceback" not in bad.stderr
+
+    out = tmp_path / "out.json"
+    good = run_cli(["run", "rolling", "--axis", "-y", "--duration", "0.3", "--json", str(out)])
+    assert good.returncode == 0, good.stderr
+    assert good.stderr == ""
+    assert json.loads(out.read_text())["config"]["task_options"]["axis"] == "-y"
+
+
+# --- official model and bench ---------------------------------------------------------------
+
+
+def test_official_model_runs(official_model_path, tmp_path):
+    out = tmp_path / "official.json"
+    argv = ["run", "rolling", "--model", "official", "--model-path", str(official_model_path)]
+    assert main([*argv, "--duration", "0.5", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["config"]["scene"]["hand"] == "official"
+    assert result["timing"]["planner_iterations"] == 15
+
+
+def test_bench_planner_tiny(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    argv = ["bench", "planner", "--ks", "4", "--iterations", "3", "--warmup", "0.3", "--rtf-duration", "0.3"]
+    assert main([*argv, "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert "max_k_at_30hz" in result and isinstance(result["max_k_at_30hz"], int)
+    (row,) = result["planner"]
+    assert row["k"] == 4 and row["iterations"] == 3
+    assert {"median_plan_ms", "median_rollout_ms", "overhead_ratio"} <= set(row)
+    assert {"platform", "cpu_count", "processor", "mujoco", "nthread"} <= set(result["machine"])
+    assert "realtime_factor" in result["lockstep"]
+    assert "max K at 30 Hz" in capsys.readouterr().out

@@ -1,0 +1,143 @@
+"""The lock-step closed loop on the rolling task: drops, determinism, drop handling."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from dexmpc.models.scene import SceneOptions, build_scene
+from dexmpc.runtime.closed_loop import ClosedLoop
+from dexmpc.tasks.base import HOLD_POSE, TaskError
+from dexmpc.tasks.rolling import RollingTask, parse_axis
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return build_scene(SceneOptions())
+
+
+def _run(scene, seed: int = 0, duration: float = 3.0, nthread: int | None = None):
+    task = RollingTask(scene)
+    loop = ClosedLoop(task, task.planner_defaults, seed=seed, nthread=nthread)
+    try:
+        return loop.run_lockstep(duration)
+    finally:
+        loop.close()
+
+
+@pytest.fixture(scope="module")
+def seed0(scene):
+    return _run(scene, seed=0)
+
+
+def test_metrics_of_a_three_second_run(seed0):
+    m = seed0.metrics
+    assert {"rotational_velocity_rad_s", "drops_per_minute"} <= set(m)
+    assert m["duration_s"] == 3.0
+    assert np.isfinite(m["rotational_velocity_rad_s"])
+    # drops per minute = drops / (3 s / 60 s) = 20 * drops
+    assert m["drops_per_minute"] == pytest.approx(20.0 * m["drops"])
+    assert m["drops"] == len(seed0.log.drop_times)
+    # 30 Hz for 3 s: 90 planner iterations, one log row each
+    assert seed0.planner_iterations == 90
+    assert len(seed0.log.times) == 90
+    # the plant steps 0.01 s until it reaches k/30 s, so control steps land on the 0.01 grid at
+    # ceil(k/30 / 0.01) * 0.01: 0, 0.04 (>= 0.0333), 0.07 (>= 0.0667), 0.10
+    np.testing.assert_allclose(seed0.log.times[:4], [0.0, 0.04, 0.07, 0.10], rtol=0, atol=1e-9)
+    assert set(seed0.log.term_costs[0]) >= {"in_hand", "orientation", "hold_ball"}
+
+
+def test_ball_stays_in_the_hand_for_three_seconds(seed0):
+    assert seed0.log.drop_times == []
+    assert seed0.metrics["drops_per_minute"] == 0.0
+
+
+def test_reset_respects_the_tendon_constraints(scene):
+    task = RollingTask(scene)
+    loop = ClosedLoop(task, task.planner_defaults, seed=0, nthread=1)
+    try:
+        loop.reset()
+        # every rolling pair q_a - q_b and every 0.71 q_pip - q_dip within its +-0.001 range
+        assert np.max(np.abs(loop.plant.ten_length)) <= 0.001 + 1e-9
+    finally:
+        loop.close()
+
+
+def test_reset_puts_the_hand_in_the_hold_pose(scene):
+    task = RollingTask(scene)
+    loop = ClosedLoop(task, task.planner_defaults, seed=0, nthread=1)
+    try:
+        loop.reset()
+        np.testing.assert_allclose(scene.sensor(loop.plant.sensordata, "hand_qpos"), HOLD_POSE)
+        np.testing.assert_allclose(loop.plant.ctrl, HOLD_POSE)
+        # the ball starts at the target within the +-3 mm random offset
+        assert np.linalg.norm(scene.sensor(loop.plant.sensordata, "ball_pos")) < 0.005
+    finally:
+        loop.close()
+
+
+def test_same_seed_gives_identical_runs(scene, seed0):
+    again = _run(scene, seed=0, nthread=1)  # also a different thread count than the default 2
+    assert again.metrics == seed0.metrics
+    np.testing.assert_array_equal(again.log.array(), seed0.log.array())
+    assert again.log.drop_times == seed0.log.drop_times
+
+
+def test_a_drop_is_detected_and_the_ball_reinitialised(scene):
+    task = RollingTask(scene)
+    loop = ClosedLoop(task, task.planner_defaults, seed=0, nthread=1)
+    try:
+        loop.reset()
+        plant = loop.plant
+        assert loop._handle_drop() is False  # resting in the palm: nothing to do
+        assert loop.log.drop_times == []
+        for _ in range(5):
+            mujoco.mj_step(scene.model, plant)
+        # teleport the ball 0.2 m straight down in the world (floor at -0.25): below the palm
+        plant.qpos[scene.ball_qpos.start : scene.ball_qpos.start + 3] = scene.ball_rest_pos - [0.0, 0.0, 0.2]
+        plant.qvel[scene.ball_qvel] = [0.0, 0.0, -1.0, 0.0, 0.0, 0.0]
+        mujoco.mj_forward(scene.model, plant)
+        assert task.is_dropped(plant.sensordata)
+        assert loop._handle_drop() is True
+        assert loop.log.drop_times == [pytest.approx(0.05)]  # 5 steps of 0.01 s
+        # back on the target (within the +-3 mm offset), at rest
+        assert np.linalg.norm(scene.sensor(plant.sensordata, "ball_pos")) < 0.005
+        np.testing.assert_array_equal(plant.qvel[scene.ball_qvel], 0.0)
+        assert loop._handle_drop() is False
+        assert len(loop.log.drop_times) == 1
+    finally:
+        loop.close()
+
+
+def test_far_off_the_palm_counts_as_dropped(scene):
+    task = RollingTask(scene)
+    data = mujoco.MjData(scene.model)
+    scene.reset(data)
+    assert not task.is_dropped(data.sensordata)
+    # 0.15 m sideways (hand y) at the resting height: |rel| = 0.15 > 0.12
+    data.qpos[scene.ball_qpos.start : scene.ball_qpos.start + 3] = scene.ball_rest_pos + scene.hand_to_world @ [
+        0.0,
+        0.15,
+        0.0,
+    ]
+    mujoco.mj_forward(scene.model, data)
+    assert task.is_dropped(data.sensordata)
+
+
+@pytest.mark.parametrize(("text", "key"), [("+x", "+x"), ("-y", "-y"), ("z", "+z"), (" -Z ", "-z"), ("X", "+x")])
+def test_parse_axis_accepts(text, key):
+    assert parse_axis(text) == key
+
+
+@pytest.mark.parametrize("text", ["w", "", "+w", "xy", "--x"])
+def test_parse_axis_rejects(text):
+    with pytest.raises(TaskError, match="unknown axis"):
+        parse_axis(text)
+
+
+def test_rolling_task_axis(scene):
+    np.testing.assert_array_equal(RollingTask(scene, axis="-y").axis, [0.0, -1.0, 0.0])
+    np.testing.assert_array_equal(RollingTask(scene, axis="z").axis, [0.0, 0.0, 1.0])
+    with pytest.raises(TaskError):
+        RollingTask(scene, axis="w")
