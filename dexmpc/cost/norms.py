@@ -37,6 +37,11 @@ def pseudo_huber(r: np.ndarray, p: float = 0.02) -> np.ndarray:
     return 2.0 * p * p * (np.sqrt(1.0 + np.sum(r * r, axis=-1) / (p * p)) - 1.0)
 
 
+def quartic(r: np.ndarray, p: float = 0.02) -> np.ndarray:
+    """(|r| / p)^4: negligible well inside p, a steep soft wall beyond it (keeps a ball in a palm)."""
+    return (np.sum(r * r, axis=-1) / (p * p)) ** 2
+
+
 def signed_quadratic(r: np.ndarray, p: float = 0.0) -> np.ndarray:
     """Per component r_i |r_i|: paired with a negative weight it rewards motion along +r_i."""
     return np.sum(r * np.abs(r), axis=-1)
@@ -48,4 +53,5 @@ NORMS: dict[str, Norm] = {
     "smooth_abs": smooth_abs,
     "abs": absolute,
     "pseudo_huber": pseudo_huber,
+    "quartic": quartic,
 }

@@ -23,7 +23,7 @@ import mujoco
 import numpy as np
 from pydantic import BaseModel
 
-from dexmpc.cost.weights import ConfigError, load_cost_config
+from dexmpc.cost.weights import ConfigError, CostConfig, load_cost_config
 from dexmpc.models.scene import Scene, SceneOptions, build_scene
 from dexmpc.runtime.closed_loop import ClosedLoop
 from dexmpc.tasks.base import EpisodeLog
@@ -137,6 +137,10 @@ def run_task(
     viewer: bool = False,
     nthread: int | None = None,
     on_progress: ProgressCallback | None = None,
+    cost: CostConfig | None = None,
+    keep_frames: int = 0,
+    video_size: tuple[int, int] = (640, 480),
+    task_options: dict | None = None,
 ) -> tuple[dict, EpisodeLog]:
     """Run `task_name` for `duration` simulated seconds; return ``(result, log)``.
 
@@ -145,6 +149,11 @@ def run_task(
     realtime: planner in a thread on the wall clock instead of one iteration per control step.
     video_path: an MP4 of the "side" camera, one frame per control step (30 fps).
     viewer: also show the plant in a passive MuJoCo viewer, if one can open.
+    cost: a validated cost config to use instead of the task default (wins over weights_path).
+    keep_frames: keep the last N rendered frames in ``log.frames`` (for a vision model); renders
+      even without video_path.
+    video_size: (width, height) of rendered frames.
+    task_options: extra keyword options for the task (e.g. {"throws": 100}).
 
     ``result`` = {"task", "metrics", "config": {"task", "task_options", "planner", "cost", "scene",
     "seed", "duration_s", "mode"}, "timing": {"wall_time_s", "realtime_factor", "median_plan_ms",
@@ -159,10 +168,13 @@ def run_task(
     if model != "official" and model_path:
         raise ConfigError("a model path is only used with the official model (--model official)")
     check_output_path(video_path, "video")
-    cost = load_cost_config(weights_path, cls.default_cost) if weights_path else cls.default_cost
+    if cost is None:
+        cost = load_cost_config(weights_path, cls.default_cost) if weights_path else cls.default_cost
 
     scene = build_scene(SceneOptions(hand=model, model_path=model_path))  # type: ignore[arg-type]
-    options = {} if axis is None else {"axis": axis}
+    options = dict(task_options or {})
+    if axis is not None:
+        options["axis"] = axis
     task = make_task(task_name, scene, cost, **options)
     planner_config = task.planner_defaults
     config = {
@@ -179,10 +191,13 @@ def run_task(
     loop = ClosedLoop(task, planner_config, seed=seed, nthread=nthread)
     recorder = None
     handle = None
-    if video_path is not None:
+    if video_path is not None or keep_frames > 0:
         from dexmpc.media.video import VideoRecorder
 
-        recorder = VideoRecorder(scene.model, video_path, camera="side")
+        width, height = video_size
+        recorder = VideoRecorder(
+            scene.model, video_path, camera="side", width=width, height=height, keep_frames=keep_frames
+        )
         if not recorder.available:
             recorder.close()
             recorder = None
@@ -210,6 +225,7 @@ def run_task(
         pass  # report the part that ran, below
     finally:
         wall = wallclock.perf_counter() - start
+        frames = list(recorder.frames) if recorder is not None else []
         video = recorder.close() if recorder is not None else None
         if handle is not None:
             handle.close()
@@ -221,9 +237,11 @@ def run_task(
         # lock-step plans once per logged control step; a real-time run's count died with the loop
         timing = _timing(elapsed, wall, [], None if realtime else len(loop.log.times))
         result = _result(task_name, metrics, config, timing, video, elapsed, interrupted=True)
+        loop.log.frames = frames
         raise EpisodeInterrupted(to_jsonable(result), loop.log)
     timing = _timing(duration, episode.wall_time_s, episode.plan_times_s, episode.planner_iterations)
     result = _result(task_name, episode.metrics, config, timing, video, float(duration), interrupted=False)
+    episode.log.frames = frames
     return to_jsonable(result), episode.log
 
 

@@ -31,6 +31,7 @@ class EpisodeLog:
     sensordata: list[np.ndarray] = field(default_factory=list)
     term_costs: list[dict[str, float]] = field(default_factory=list)
     drop_times: list[float] = field(default_factory=list)
+    frames: list[np.ndarray] = field(default_factory=list)  # rendered frames, when asked for
 
     def array(self) -> np.ndarray:
         return np.asarray(self.sensordata)
