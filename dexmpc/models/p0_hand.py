@@ -90,20 +90,41 @@ def _rolling_chain(
     return "".join(xml) + "".join(reversed(closers))
 
 
+def finger_frame(f: FingerParams) -> np.ndarray:
+    """Rotation whose columns are the finger's direction, minus its flexion axis, and their cross."""
+    psi, beta = math.radians(f.splay_deg), math.radians(f.convergence_deg)
+    direction = np.array([math.cos(psi), math.sin(psi), 0.0])
+    axis0 = np.array([math.sin(psi), -math.cos(psi), 0.0])  # flexion axis without convergence
+    return _frame(direction, axis0 * math.cos(beta) + np.cross(direction, axis0) * math.sin(beta))
+
+
 def _finger_xml(f: FingerParams, p: HandParams) -> str:
     s_mcp = p.hinge_spacing[0]
-    z = -p.link_radii[0]  # link centre line below the palm surface so the flat finger is flush
+    frame = finger_frame(f)
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, frame.flatten())
+    # the MCP joint centre sits at (base_x, base_y); its first hinge half a spacing back
+    start = np.array([f.base_x, f.base_y, -p.link_radii[0]]) - frame[:, 0] * s_mcp / 2
     chain = _rolling_chain(f.name, f.lengths, f.masses, p.link_radii, (1.0, 0.0, 0.0), FLEX_AXIS, p, True)
-    return f'<body name="{f.name}_base" pos="{_fmt(f.base_x - s_mcp / 2, f.base_y, z)}">{chain}</body>'
+    return f'<body name="{f.name}_base" pos="{_fmt(*start)}" quat="{_fmt(*quat)}">{chain}</body>'
+
+
+def _frame(direction: np.ndarray, flex_axis: np.ndarray) -> np.ndarray:
+    """Columns: the link direction, minus the flexion axis (made orthogonal), and their cross."""
+    d = direction / np.linalg.norm(direction)
+    a = flex_axis - d * (flex_axis @ d)
+    a /= np.linalg.norm(a)
+    return np.column_stack([d, -a, np.cross(d, -a)])
 
 
 def _thumb_xml(p: HandParams) -> str:
     t = p.thumb
-    # CMC rotation swings the thumb from beside the palm (pointing -y) up and over the palm.
-    cmc_axis = _unit(-0.8, 0.0, 0.6)
-    direction = (0.0, -1.0, 0.0)
-    # MCP bends the thumb out of the CMC sweep plane.
-    mcp_axis = _unit(-0.6, 0.0, -0.8)
+    # The thumb's local frame: +x along the thumb, (0, -1, 0) its PIP/DIP flexion axis.
+    frame = _frame(np.array(t.direction), np.array(t.flex_axis))
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, frame.flatten())
+    cmc_axis = frame.T @ np.array(_unit(*t.cmc_axis))
+    mcp_axis = frame.T @ np.array(_unit(*t.mcp_axis))
     s_pip = p.hinge_spacing[1]
     first = t.lengths[0] - s_pip / 2
     chain = _rolling_chain(
@@ -111,21 +132,21 @@ def _thumb_xml(p: HandParams) -> str:
         t.lengths,
         t.masses[1:],
         (t.radius, t.radius * 0.9, t.radius * 0.85),
-        direction,
-        _fmt(*cmc_axis),
+        (1.0, 0.0, 0.0),
+        FLEX_AXIS,
         p,
         False,
     )
     return (
-        f'<body name="thumb_base" pos="{_fmt(*t.base_pos)}">'
+        f'<body name="thumb_base" pos="{_fmt(*t.base_pos)}" quat="{_fmt(*quat)}">'
         f'<joint name="thumb_cmc" axis="{_fmt(*cmc_axis)}" range="{_fmt(*t.cmc_range)}"/>'
         f'<geom name="thumb_base" type="capsule" size="{t.radius:.6g}" mass="{t.masses[0]:.6g}" '
-        f'fromto="0 0 0 0 {-t.cmc_to_mcp + 0.004:.6g} 0" {HAND_CONTACT}/>'
-        f'<body name="thumb_proximal" pos="0 {-t.cmc_to_mcp:.6g} 0">'
+        f'fromto="0 0 0 {t.cmc_to_mcp - 0.004:.6g} 0 0" {HAND_CONTACT}/>'
+        f'<body name="thumb_proximal" pos="{t.cmc_to_mcp:.6g} 0 0">'
         f'<joint name="thumb_mcp" axis="{_fmt(*mcp_axis)}" range="{_fmt(*t.mcp_range)}"/>'
         f'<geom name="thumb_proximal" type="capsule" size="{t.radius:.6g}" mass="{t.masses[1]:.6g}" '
-        f'fromto="0 -0.002 0 0 {-(first - 0.002):.6g} 0" {HAND_CONTACT}/>'
-        f'<body name="thumb_chain" pos="0 {-first:.6g} 0">{chain}</body>'
+        f'fromto="0.002 0 0 {first - 0.002:.6g} 0 0" {HAND_CONTACT}/>'
+        f'<body name="thumb_chain" pos="{first:.6g} 0 0">{chain}</body>'
         "</body></body>"
     )
 

@@ -23,11 +23,23 @@ class FingerParams:
     base_y: float  # y of the finger centre line
     lengths: tuple[float, float, float]  # contact-to-contact proximal / middle / distal
     masses: tuple[float, float, float]
+    # The fingers fan out (splay: yaw of the finger about the palm normal, + toward +y) and their
+    # hinge axes are tilted about the finger (convergence, + turns a flexing tip toward -y), so a
+    # curling hand closes in on the palm centre like the real one.
+    splay_deg: float = 0.0
+    convergence_deg: float = 0.0
 
 
 @dataclass(frozen=True)
 class ThumbParams:
-    base_pos: tuple[float, float, float] = (0.045, -0.034, -0.010)
+    """The thumb at rest lies beside the palm pointing out (-y). Directions are in the hand frame
+    at zero joint angles, rounded from the real hand's kinematics."""
+
+    base_pos: tuple[float, float, float] = (0.062, -0.030, -0.002)  # CMC joint
+    direction: tuple[float, float, float] = (-0.21, -0.95, 0.25)  # CMC toward the tip
+    cmc_axis: tuple[float, float, float] = (-0.70, 0.30, 0.65)  # swings the thumb over the palm
+    mcp_axis: tuple[float, float, float] = (-0.70, -0.09, -0.71)
+    flex_axis: tuple[float, float, float] = (-0.09, 0.28, 0.955)  # PIP and DIP curl the tip
     cmc_to_mcp: float = 0.015  # the CMC is two plain hinges this far apart
     lengths: tuple[float, float, float] = (0.038, 0.0265, 0.029)
     masses: tuple[float, float, float, float] = (0.0026, 0.0084, 0.0056, 0.0040)
@@ -69,10 +81,10 @@ class HandParams:
     friction: tuple[float, float, float] = (1.0, 0.005, 0.001)
     fingers: tuple[FingerParams, ...] = field(
         default_factory=lambda: (
-            FingerParams("index", 0.1140, -0.0353, (0.046, 0.034, 0.027), (0.0091, 0.0048, 0.0039)),
+            FingerParams("index", 0.1140, -0.0353, (0.046, 0.034, 0.027), (0.0091, 0.0048, 0.0039), -6.6, -5.2),
             FingerParams("middle", 0.1160, -0.0118, (0.050, 0.036, 0.027), (0.0104, 0.0054, 0.0039)),
-            FingerParams("ring", 0.1110, 0.0117, (0.046, 0.034, 0.027), (0.0091, 0.0048, 0.0039)),
-            FingerParams("pinky", 0.1000, 0.0352, (0.042, 0.030, 0.027), (0.0084, 0.0045, 0.0039)),
+            FingerParams("ring", 0.1110, 0.0117, (0.046, 0.034, 0.027), (0.0091, 0.0048, 0.0039), 6.6, 5.2),
+            FingerParams("pinky", 0.1000, 0.0352, (0.042, 0.030, 0.027), (0.0084, 0.0045, 0.0039), 14.5, 12.4),
         )
     )
     thumb: ThumbParams = field(default_factory=ThumbParams)
