@@ -47,6 +47,7 @@ class Scene:
     ball_qvel: slice = field(default_factory=lambda: slice(0))
     ball_rest_pos: np.ndarray = field(default_factory=lambda: np.zeros(3))  # world frame
     hand_to_world: np.ndarray = field(default_factory=lambda: np.eye(3))  # rotation, hand -> world
+    arm_home: np.ndarray = field(default_factory=lambda: np.zeros(0))  # arm actuator commands at rest
     hand_origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     @property

@@ -49,7 +49,9 @@ class Task(ABC):
         self.objective = Objective(scene, self.cost, self.targets)
 
     def initial_ctrl(self) -> np.ndarray:
-        return np.clip(HOLD_POSE, self.scene.ctrl_low, self.scene.ctrl_high)
+        """Hand in the hold pose; an arm (if any) at its home pose."""
+        ctrl = np.concatenate([HOLD_POSE, self.scene.arm_home])
+        return np.clip(ctrl, self.scene.ctrl_low, self.scene.ctrl_high)
 
     def update_targets(self, sensordata: np.ndarray, time: float) -> None:  # noqa: B027 (optional hook)
         """Called once per control step with the plant's sensors, before planning."""
