@@ -62,16 +62,25 @@ class ClosedLoop:
         ctrl = self.task.initial_ctrl()
         self.scene.set_hand_pose(self.plant, ctrl)  # start with the hand already in its pose
         mujoco.mj_forward(self.plant_model, self.plant)
+        self.task.on_reset(self.plant, self.rng)
+        mujoco.mj_forward(self.plant_model, self.plant)
         self.planner.reset(ctrl, self.plant.time)
         self.log = EpisodeLog()
 
     def _handle_drop(self) -> bool:
-        if self.task.is_dropped(self.plant.sensordata):
+        if self.task.handles_drops and self.task.is_dropped(self.plant.sensordata):
             self.log.drop_times.append(float(self.plant.time))
             self.scene.place_ball(self.plant, self.rng)
             mujoco.mj_forward(self.plant_model, self.plant)
             return True
         return False
+
+    def _after_step(self) -> str:
+        verdict = self.task.after_control_step(self.plant, self.rng)
+        if verdict == "reset":
+            mujoco.mj_forward(self.plant_model, self.plant)
+            self.planner.reset(self.task.initial_ctrl(), self.plant.time)
+        return verdict
 
     def _record(self, breakdown: dict[str, float] | None) -> None:
         self.log.times.append(float(self.plant.time))
@@ -103,7 +112,10 @@ class ClosedLoop:
             while self.plant.time < t_next - 1e-9:
                 mujoco.mj_step(self.plant_model, self.plant)
             if on_step is not None:
-                on_step(self.plant, k * period)
+                on_step(self.plant, self.plant.time)
+            if self._after_step() == "stop":
+                duration = float(self.plant.time)  # the task ended the episode early
+                break
         wall = wallclock.perf_counter() - start
         metrics = self.task.metrics(self.log, duration)
         return EpisodeResult(metrics, self.log, wall, steps, plan_times)
@@ -153,7 +165,10 @@ class ClosedLoop:
                     shared["time"] = self.plant.time
                     shared["sensors"] = self.plant.sensordata.copy()
                 if on_step is not None:
-                    on_step(self.plant, k * period)
+                    on_step(self.plant, self.plant.time)
+                if self._after_step() == "stop":
+                    duration = float(self.plant.time)
+                    break
                 k += 1
                 # wait for the wall clock to catch up with the plant
                 lag = start + self.plant.time - wallclock.perf_counter()

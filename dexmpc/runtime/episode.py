@@ -25,7 +25,7 @@ from pydantic import BaseModel
 
 from dexmpc.cost.weights import ConfigError, CostConfig, load_cost_config
 from dexmpc.models.scene import Scene, SceneOptions, build_scene
-from dexmpc.runtime.closed_loop import ClosedLoop
+from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop
 from dexmpc.tasks.base import EpisodeLog
 from dexmpc.tasks.registry import get_task_class, make_task
 
@@ -141,6 +141,8 @@ def run_task(
     keep_frames: int = 0,
     video_size: tuple[int, int] = (640, 480),
     task_options: dict | None = None,
+    record_from_s: float = 0.0,
+    video_fps: int = 30,
 ) -> tuple[dict, EpisodeLog]:
     """Run `task_name` for `duration` simulated seconds; return ``(result, log)``.
 
@@ -154,6 +156,9 @@ def run_task(
       even without video_path.
     video_size: (width, height) of rendered frames.
     task_options: extra keyword options for the task (e.g. {"throws": 100}).
+    record_from_s: render (video and kept frames) only from this simulated time on; the seconds
+      spent rendering are ``result["timing"]["render_s"]``.
+    video_fps: frames per second rendered (video and kept frames); a divisor of the 30 Hz control rate.
 
     ``result`` = {"task", "metrics", "config": {"task", "task_options", "planner", "cost", "scene",
     "seed", "duration_s", "mode"}, "timing": {"wall_time_s", "realtime_factor", "median_plan_ms",
@@ -168,10 +173,12 @@ def run_task(
     if model != "official" and model_path:
         raise ConfigError("a model path is only used with the official model (--model official)")
     check_output_path(video_path, "video")
+    if not isinstance(video_fps, int) or video_fps <= 0 or round(CONTROL_HZ) % video_fps:
+        raise ConfigError(f"video fps must divide the {CONTROL_HZ:g} Hz control rate (got {video_fps})")
     if cost is None:
         cost = load_cost_config(weights_path, cls.default_cost) if weights_path else cls.default_cost
 
-    scene = build_scene(SceneOptions(hand=model, model_path=model_path))  # type: ignore[arg-type]
+    scene = build_scene(SceneOptions(hand=model, model_path=model_path, **cls.scene_overrides))  # type: ignore[arg-type]
     options = dict(task_options or {})
     if axis is not None:
         options["axis"] = axis
@@ -196,7 +203,13 @@ def run_task(
 
         width, height = video_size
         recorder = VideoRecorder(
-            scene.model, video_path, camera="side", width=width, height=height, keep_frames=keep_frames
+            scene.model,
+            video_path,
+            camera="side",
+            width=width,
+            height=height,
+            fps=video_fps,
+            keep_frames=keep_frames,
         )
         if not recorder.available:
             recorder.close()
@@ -204,10 +217,18 @@ def run_task(
     if viewer:
         handle = open_viewer(scene.model, loop.plant)
 
+    render_s = [0.0]
+    render_every = round(CONTROL_HZ) // video_fps
+    recorded_steps = [0]
+
     def on_step(data: mujoco.MjData, _t: float) -> None:
         nonlocal handle
-        if recorder is not None:
-            recorder.capture(data)
+        if recorder is not None and data.time >= record_from_s - 1e-9:
+            if recorded_steps[0] % render_every == 0:
+                t0 = wallclock.perf_counter()
+                recorder.capture(data)
+                render_s[0] += wallclock.perf_counter() - t0
+            recorded_steps[0] += 1
         if handle is not None:
             if handle.is_running():
                 handle.sync()
@@ -240,6 +261,7 @@ def run_task(
         loop.log.frames = frames
         raise EpisodeInterrupted(to_jsonable(result), loop.log)
     timing = _timing(duration, episode.wall_time_s, episode.plan_times_s, episode.planner_iterations)
+    timing["render_s"] = render_s[0]
     result = _result(task_name, episode.metrics, config, timing, video, float(duration), interrupted=False)
     episode.log.frames = frames
     return to_jsonable(result), episode.log

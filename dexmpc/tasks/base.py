@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
+from typing import ClassVar
 
+import mujoco
 import numpy as np
 
 from dexmpc.cost.objective import Objective
@@ -41,6 +43,9 @@ class Task(ABC):
     name: str = ""
     planner_defaults: PlannerConfig = PlannerConfig()
     default_cost: CostConfig = CostConfig()
+    scene_overrides: ClassVar[dict] = {}  # SceneOptions fields this task needs (e.g. an arm)
+    handles_drops: bool = True  # the loop re-places a dropped ball; a task may manage it itself
+    drop_distance: float | None = 0.12  # m; None for tasks whose ball flies (it may be far, not lost)
 
     def __init__(self, scene: Scene, cost: CostConfig | None = None) -> None:
         self.scene = scene
@@ -56,14 +61,27 @@ class Task(ABC):
     def update_targets(self, sensordata: np.ndarray, time: float) -> None:  # noqa: B027 (optional hook)
         """Called once per control step with the plant's sensors, before planning."""
 
+    def on_reset(self, data: mujoco.MjData, rng: np.random.Generator) -> None:  # noqa: B027 (optional hook)
+        """Called once after the plant is reset, before the first control step."""
+
+    def after_control_step(self, data: mujoco.MjData, rng: np.random.Generator) -> str:
+        """Called after each control period of plant motion. Return "continue", "reset" (the task
+        re-posed the plant: restart the planner from the hand's initial commands) or "stop"."""
+        return "continue"
+
+    def floor_height(self, ball_radius: float) -> float:
+        """World z below which the ball counts as on the floor."""
+        return float(getattr(self.scene, "floor_z", -FLOOR_DEPTH)) + ball_radius + 0.005
+
     def is_dropped(self, sensordata: np.ndarray) -> bool:
-        """The ball has left the hand: more than a radius below its resting point, far from the
-        palm, or on the floor."""
+        """The ball has left the hand: more than a radius below the palm plane at its resting
+        point (it fell past an edge), on the floor, or (when the task sets `drop_distance`)
+        farther than that from the palm's optimal point."""
         r = self.scene.options.ball_radius
         rel = self.scene.sensor(sensordata, "ball_pos")
         world_z = self.scene.sensor(sensordata, "ball_world_pos")[2]
-        floor_z = -FLOOR_DEPTH + r + 0.005
-        return bool(rel[2] < -r or np.linalg.norm(rel) > 0.12 or world_z < floor_z)
+        far = self.drop_distance is not None and np.linalg.norm(rel) > self.drop_distance
+        return bool(rel[2] < -r or far or world_z < self.floor_height(r))
 
     @abstractmethod
     def metrics(self, log: EpisodeLog, duration: float) -> dict[str, float]:

@@ -11,10 +11,15 @@ import inspect
 from dexmpc.cost.weights import CostConfig
 from dexmpc.models.scene import Scene
 from dexmpc.tasks.base import Task, TaskError
+from dexmpc.tasks.catching import CatchingTask
+from dexmpc.tasks.flipping import FlippingArmTask, FlippingTask
 from dexmpc.tasks.rolling import RollingTask
 
 TASKS: dict[str, type[Task]] = {
     "rolling": RollingTask,
+    "flipping": FlippingTask,
+    "flipping_arm": FlippingArmTask,
+    "catching": CatchingTask,
 }
 
 
