@@ -79,6 +79,12 @@ def test_absolute_norm():
     assert norms.absolute(np.array([1.0, -2.0, 3.0])) == 6.0
 
 
+def test_quartic_norm():
+    # (|r|^2 / p^2)^2: r = (0.03, 0.04), |r| = 0.05, p = 0.05 -> 1; p = 0.1 -> (0.0025 / 0.01)^2 = 0.0625
+    assert norms.quartic(np.array([0.03, 0.04]), 0.05) == pytest.approx(1.0)
+    assert norms.quartic(np.array([0.03, 0.04]), 0.1) == pytest.approx(0.0625)
+
+
 def test_pseudo_huber_norm():
     # 2 * 144 * (sqrt(1 + 25/144) - 1) = 288 * (13/12 - 1) = 24
     assert norms.pseudo_huber(np.array([3.0, 4.0]), 12.0) == pytest.approx(24.0)
@@ -97,7 +103,7 @@ def test_norms_reduce_the_last_axis_only():
     r = np.ones((2, 3, 4))
     for name, norm in norms.NORMS.items():
         assert norm(r, 0.1).shape == (2, 3), name
-    assert set(norms.NORMS) == {"quadratic", "l2", "smooth_abs", "abs", "pseudo_huber"}
+    assert set(norms.NORMS) == {"quadratic", "l2", "smooth_abs", "abs", "pseudo_huber", "quartic"}
 
 
 # ---------------------------------------------------------------- the eight terms
