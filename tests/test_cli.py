@@ -191,7 +191,7 @@ def test_missing_weights_file(tmp_path, capsys):
 def test_registry():
     assert TASKS["rolling"] is RollingTask
     scene = build_scene()
-    with pytest.raises(TaskError, match="choose from rolling"):
+    with pytest.raises(TaskError, match="choose from catching, flipping, flipping_arm, rolling"):
         make_task("nope", scene)
     with pytest.raises(TaskError, match="does not take"):
         make_task("rolling", scene, None, speed=2.0)

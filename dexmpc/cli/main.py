@@ -2,6 +2,9 @@
 
     dexmpc run TASK [--axis -y] [--duration 120] [--seed 0] [--json out.json] [--video out.mp4]
                     [--viewer] [--realtime] [--model ours|official] [--model-path PATH] [--weights FILE]
+                    [--throws 100] [--target-height M]
+    dexmpc eval [--tasks rolling,flipping,flipping_arm,catching] [--duration 600] [--seed 0] [--out DIR]
+                [--workers N] [--weights TASK=FILE ...] [--throws 100]
     dexmpc bench planner [--json out.json] [--ks 10,32,64] [--horizon 25] [--iterations 60]
 
 User errors print one line ``dexmpc: error: ...`` to stderr and exit with 2; Ctrl-C exits with 130
@@ -26,12 +29,14 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from dexmpc.cli import adapt_cmd, eval_cmd, search_cmd
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.official import ModelLoadError
 from dexmpc.planners.predictive_sampling import PlannerConfig
 from dexmpc.runtime.episode import EpisodeInterrupted, check_output_path, run_task, write_json
 from dexmpc.tasks.base import TaskError
 from dexmpc.tasks.registry import task_names
+from dexmpc.tasks.registry import task_options as accepted_task_options
 
 PROG = "dexmpc"
 EXIT_USAGE = 2
@@ -66,6 +71,16 @@ def _duration(text: str) -> float:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
     if not math.isfinite(value) or value <= 0:
         raise argparse.ArgumentTypeError(f"must be a positive, finite number of seconds (got {text!r})")
+    return value
+
+
+def _positive_metres(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive, finite height in metres (got {text!r})")
     return value
 
 
@@ -134,8 +149,19 @@ def build_parser() -> argparse.ArgumentParser:
         allow_abbrev=False,
     )
     run.add_argument("task", metavar="TASK", help=f"task name: {', '.join(task_names())}")
-    run.add_argument("--axis", help="rolling axis in the hand frame: +x -x +y -y +z -z (default: the task's, -y)")
-    run.add_argument("--duration", type=_duration, default=120.0, help="simulated seconds (default: 120)")
+    run.add_argument("--axis", help="rolling only: axis in the hand frame, +x -x +y -y +z -z (default: the task's, -y)")
+    run.add_argument(
+        "--duration",
+        type=_duration,
+        help="simulated seconds (default: 120; catching: until all throws are done)",
+    )
+    run.add_argument("--throws", metavar="N", type=_int_in(1), help="catching only: number of throws (default: 100)")
+    run.add_argument(
+        "--target-height",
+        metavar="M",
+        type=_positive_metres,
+        help="flipping tasks only: target flip height in metres above the palm (default: the task's)",
+    )
     run.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     run.add_argument("--json", metavar="PATH", help="write the result (metrics, config, timing) as JSON")
     run.add_argument("--video", metavar="PATH", help="record an MP4 of the side camera (30 fps)")
@@ -185,6 +211,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="closed-loop seconds before timing, for a realistic state (default: 2)",
     )
     planner.set_defaults(func=_cmd_bench_planner)
+    search_cmd.add_parser(commands)
+    adapt_cmd.add_parser(commands)
+    eval_cmd.add_parser(commands)
     return parser
 
 
@@ -289,8 +318,23 @@ def _status(console: Console, message: str) -> Iterator:
 # --- commands -------------------------------------------------------------------------------
 
 
+RUN_TASK_FLAGS = {"axis": "--axis", "throws": "--throws", "target_height": "--target-height"}
+
+
+def _run_task_options(args: argparse.Namespace) -> dict:
+    """--throws and --target-height as task options; TaskError (one line) for a flag the task
+    does not take (--axis included, which run_task passes itself)."""
+    accepted = accepted_task_options(args.task)  # TaskError for an unknown task
+    for option, flag in RUN_TASK_FLAGS.items():
+        if getattr(args, option) is not None and option not in accepted:
+            users = [name for name in task_names() if option in accepted_task_options(name)]
+            raise TaskError(f"{flag} applies only to {' and '.join(users) or 'no task'} (not {args.task!r})")
+    return {o: getattr(args, o) for o in ("throws", "target_height") if getattr(args, o) is not None}
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     model = args.model or ("official" if args.model_path else "ours")
+    options = _run_task_options(args)
     check_output_path(args.json, "JSON")
     stderr = Console(stderr=True)
     progress = Progress(
@@ -304,7 +348,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     )
     interrupted = False
     with progress:
-        bar = progress.add_task(args.task, total=args.duration)
+        bar = progress.add_task(args.task, total=args.duration or 0.0)  # catching: its max_duration, below
         try:
             result, _log = run_task(
                 args.task,
@@ -318,7 +362,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 video_path=args.video,
                 viewer=args.viewer,
                 nthread=args.nthread,
-                on_progress=lambda t, _total: progress.update(bar, completed=t),
+                on_progress=lambda t, total: progress.update(bar, completed=t, total=total),
+                task_options=options,
             )
         except EpisodeInterrupted as stop:
             result, interrupted = stop.result, True

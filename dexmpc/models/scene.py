@@ -14,6 +14,8 @@ from typing import Literal
 import mujoco
 import numpy as np
 
+from dexmpc.models import panda
+from dexmpc.models.hand_spec import HandSpec
 from dexmpc.models.official import ModelLoadError, official_hand_spec
 from dexmpc.models.p0_hand import hand_spec
 from dexmpc.models.p0_params import ACTUATOR_NAMES, HandParams
@@ -22,7 +24,15 @@ HandModel = Literal["ours", "official"]
 
 BALL_RADIUS = 0.0325  # 6.5 cm diameter
 BALL_MASS = 0.050
-FLOOR_DEPTH = 0.25  # floor this far below the hand's origin
+FLOOR_DEPTH = 0.25  # floor this far below the hand's origin (fixed mount)
+ARM_FLOOR_Z = 0.0  # the arm stands on the floor
+CAMERA_OFFSET = np.array([0.08, -0.42, 0.22])  # the "side" camera, from the hand's origin
+# on the arm, further back: the hand moves with joints 4 and 6, the flips go higher, the wrist shows
+ARM_CAMERA_OFFSET = np.array([0.0, -0.75, 0.25])
+ARM_CAMERA_XYAXES = [1, 0, 0, 0, 0.3, 0.95]
+LIGHT_OFFSET = np.array([0.1, -0.3, 0.6])
+ARM_QPOS_SENSORS = tuple(f"q_{name}" for name in panda.ACTUATED_JOINTS)
+ARM_QVEL_SENSORS = tuple(f"qd_{name}" for name in panda.ACTUATED_JOINTS)
 
 
 @dataclass(frozen=True)
@@ -34,6 +44,10 @@ class SceneOptions:
     ball_radius: float = BALL_RADIUS
     ball_mass: float = BALL_MASS
     hand_params: HandParams | None = None  # our model's dimensions (None: the P0 defaults)
+    # The hand on a Franka Panda (joints 4 and 6 actuated) instead of the fixed mount; tilt_deg
+    # then sets the arm's home pose.
+    arm: bool = False
+    arm_model_path: str | None = None  # Menagerie's franka_emika_panda/panda.xml (None: our arm)
 
 
 @dataclass
@@ -49,6 +63,10 @@ class Scene:
     hand_to_world: np.ndarray = field(default_factory=lambda: np.eye(3))  # rotation, hand -> world
     arm_home: np.ndarray = field(default_factory=lambda: np.zeros(0))  # arm actuator commands at rest
     hand_origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    floor_z: float = -FLOOR_DEPTH  # world height of the floor's surface
+    # the arm's joints (panda_joint1..7; empty without an arm): qpos addresses and home angles
+    arm_qposadr: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    arm_home_qpos: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def nu(self) -> int:
@@ -63,8 +81,10 @@ class Scene:
         return self.model.actuator_ctrlrange[:, 1].copy()
 
     def reset(self, data: mujoco.MjData, rng: np.random.Generator | None = None) -> None:
-        """Hand at rest (all joints at 0, thumb opposed a little), ball resting in the palm."""
+        """Hand at rest (all joints at 0, thumb opposed a little), an arm at home, ball resting in
+        the palm."""
         mujoco.mj_resetData(self.model, data)
+        data.qpos[self.arm_qposadr] = self.arm_home_qpos
         self.place_ball(data, rng)
         mujoco.mj_forward(self.model, data)
 
@@ -99,11 +119,17 @@ class Scene:
         data.ctrl[:] = pose
 
     def place_ball(self, data: mujoco.MjData, rng: np.random.Generator | None = None) -> None:
-        """Put the ball at rest on the palm's optimal point (with a small random offset if rng)."""
-        pos = self.ball_rest_pos.copy()
+        """Put the ball at rest on the palm's optimal point (with a small random offset if rng).
+
+        On the arm that is where the palm is now (the arm may have moved it from home)."""
+        pos, hand_to_world = self.ball_rest_pos.copy(), self.hand_to_world
+        if self.arm_qposadr.size:
+            mujoco.mj_kinematics(self.model, data)
+            site = self.model.site("ball_target").id
+            pos, hand_to_world = data.site_xpos[site].copy(), data.site_xmat[site].reshape(3, 3).copy()
         quat = np.array([1.0, 0.0, 0.0, 0.0])
         if rng is not None:
-            pos += self.hand_to_world @ np.array([*rng.uniform(-0.003, 0.003, 2), 0.0])
+            pos += hand_to_world @ np.array([*rng.uniform(-0.003, 0.003, 2), 0.0])
             quat = rng.normal(size=4)
             quat /= np.linalg.norm(quat)
         data.qpos[self.ball_qpos] = np.concatenate([pos, quat])
@@ -120,9 +146,7 @@ def _tilt_quat(tilt_deg: float) -> np.ndarray:
     return np.array([math.cos(half), 0.0, math.sin(half), 0.0])
 
 
-def build_scene(options: SceneOptions | None = None) -> Scene:
-    """Compile the ball scene for the chosen hand model."""
-    options = options or SceneOptions()
+def _hand(options: SceneOptions) -> HandSpec:
     if options.hand == "ours":
         hand = hand_spec(options.hand_params)
     elif options.hand == "official":
@@ -131,9 +155,115 @@ def build_scene(options: SceneOptions | None = None) -> Scene:
         hand = official_hand_spec(options.model_path)
     else:
         raise ModelLoadError(f"unknown hand model {options.hand!r} (choose 'ours' or 'official')")
+    return hand
+
+
+def build_scene(options: SceneOptions | None = None) -> Scene:
+    """Compile the ball scene for the chosen hand model, on the fixed mount or on the arm."""
+    options = options or SceneOptions()
+    hand = _hand(options)
+    if options.arm:
+        return _build_arm_scene(options, hand)
 
     spec = hand.spec
     spec.modelname = f"dexmpc_ball_scene_{options.hand}"
+    _configure(spec, options)
+
+    world = spec.worldbody
+    world.add_light(pos=LIGHT_OFFSET, dir=[0, 0.4, -1], diffuse=[0.8, 0.8, 0.8])
+    _add_floor(spec, [0.1, 0.0, -FLOOR_DEPTH])
+
+    tilt = _tilt_quat(options.tilt_deg)
+    root_quat = np.zeros(4)
+    mujoco.mju_mat2Quat(root_quat, hand.root_to_hand.flatten())
+    mounted = np.zeros(4)
+    mujoco.mju_mulQuat(mounted, tilt, root_quat)
+    spec.body(hand.root).quat = mounted
+    target_local = _add_ball_target(hand, options)
+
+    hand_to_world = np.zeros(9)
+    mujoco.mju_quat2Mat(hand_to_world, tilt)
+    hand_to_world = hand_to_world.reshape(3, 3)
+    rest = hand_to_world @ target_local
+
+    _add_ball(spec, options, rest)
+    world.add_camera(name="side", pos=CAMERA_OFFSET, xyaxes=[1, 0, 0, 0, 0.45, 0.89])
+
+    _add_sensors(spec)
+    model = _compile(spec)
+
+    scene = Scene(model=model, options=options, ball_rest_pos=rest, hand_to_world=hand_to_world)
+    _locate(scene)
+    return scene
+
+
+def _build_arm_scene(options: SceneOptions, hand: HandSpec) -> Scene:
+    """The hand on the Panda's flange; the ball's rest point and the hand frame come from forward
+    kinematics at the arm's home pose."""
+    arm = panda.menagerie_panda_spec(options.arm_model_path) if options.arm_model_path else panda.panda_spec()
+    home = panda.home_qpos(options.tilt_deg)
+    spec = arm.spec
+    spec.modelname = f"dexmpc_ball_scene_{options.hand}_panda"
+    _configure(spec, options)
+
+    world = spec.worldbody
+    light = world.add_light(pos=LIGHT_OFFSET, dir=[0, 0.4, -1], diffuse=[0.8, 0.8, 0.8])
+    _add_floor(spec, [0.3, 0.0, ARM_FLOOR_Z])
+
+    root = hand.spec.body(hand.root)
+    root.quat = _mat_quat(hand.root_to_hand)  # the mount site's frame is the hand frame
+    root.gravcomp = 1.0  # the arm's controller carries the hand's weight (not the fingers')
+    _add_ball_target(hand, options)
+    panda.attach_hand(arm, hand.spec)
+
+    ball = _add_ball(spec, options, np.zeros(3))
+    camera = world.add_camera(name="side", pos=ARM_CAMERA_OFFSET, xyaxes=ARM_CAMERA_XYAXES)
+    _add_sensors(spec)
+    _add_arm_sensors(spec)
+    arm_home = panda.add_arm_control(spec, home)
+
+    # forward kinematics at home: where the hand frame and the ball's resting point are
+    model = _compile(spec, attached=True)
+    data = mujoco.MjData(model)
+    qposadr = np.array([model.jnt_qposadr[model.joint(name).id] for name in panda.JOINT_NAMES])
+    data.qpos[qposadr] = home
+    mujoco.mj_kinematics(model, data)
+    target = model.site("ball_target").id
+    rest = data.site_xpos[target].copy()
+    hand_to_world = data.site_xmat[target].reshape(3, 3).copy()
+    origin = data.xpos[model.body(hand.root).id].copy()
+
+    ball.pos = rest
+    camera.pos = origin + ARM_CAMERA_OFFSET
+    light.pos = origin + LIGHT_OFFSET
+    key_qpos = data.qpos.copy()  # for viewers: the arm at home, the ball on the palm
+    ball_adr = model.jnt_qposadr[model.joint("ball").id]
+    key_qpos[ball_adr : ball_adr + 7] = [*rest, 1.0, 0.0, 0.0, 0.0]
+    spec.add_key(name="home", qpos=key_qpos, ctrl=np.concatenate([np.zeros(model.nu - len(arm_home)), arm_home]))
+    model = _compile(spec, attached=True)
+
+    scene = Scene(
+        model=model,
+        options=options,
+        ball_rest_pos=rest,
+        hand_to_world=hand_to_world,
+        arm_home=arm_home,
+        hand_origin=origin,
+        floor_z=ARM_FLOOR_Z,
+        arm_qposadr=qposadr,
+        arm_home_qpos=home,
+    )
+    _locate(scene)
+    return scene
+
+
+def _mat_quat(mat: np.ndarray) -> np.ndarray:
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, np.asarray(mat, dtype=float).flatten())
+    return quat
+
+
+def _configure(spec: mujoco.MjSpec, options: SceneOptions) -> None:
     spec.compiler.degree = False
     spec.option.timestep = options.timestep
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
@@ -143,8 +273,8 @@ def build_scene(options: SceneOptions | None = None) -> Scene:
     spec.visual.global_.offwidth = 1280
     spec.visual.global_.offheight = 960
 
-    world = spec.worldbody
-    world.add_light(pos=[0.1, -0.3, 0.6], dir=[0, 0.4, -1], diffuse=[0.8, 0.8, 0.8])
+
+def _add_floor(spec: mujoco.MjSpec, pos: list[float]) -> None:
     grid = spec.add_texture(
         name="grid",
         type=mujoco.mjtTexture.mjTEXTURE_2D,
@@ -155,30 +285,25 @@ def build_scene(options: SceneOptions | None = None) -> Scene:
         height=256,
     )
     spec.add_material(name="floor", texrepeat=[8, 8], textures=["", grid.name])
-    world.add_geom(
+    spec.worldbody.add_geom(
         name="floor",
         type=mujoco.mjtGeom.mjGEOM_PLANE,
         size=[1.0, 1.0, 0.05],
-        pos=[0.1, 0.0, -FLOOR_DEPTH],
+        pos=pos,
         material="floor",
         contype=2,
         conaffinity=2,
     )
 
-    tilt = _tilt_quat(options.tilt_deg)
-    root_quat = np.zeros(4)
-    mujoco.mju_mat2Quat(root_quat, hand.root_to_hand.flatten())
-    mounted = np.zeros(4)
-    mujoco.mju_mulQuat(mounted, tilt, root_quat)
-    spec.body(hand.root).quat = mounted
+
+def _add_ball_target(hand: HandSpec, options: SceneOptions) -> np.ndarray:
+    """The ball's optimal point on the palm, a site in the hand frame; returns its hand-frame position."""
     target_local = hand.palm_center + np.array([0.0, 0.0, options.ball_radius + 0.001])
     hand.add_hand_site("ball_target", target_local, size=[0.003, 0, 0], rgba=[0, 1, 0, 0.5])
+    return target_local
 
-    hand_to_world = np.zeros(9)
-    mujoco.mju_quat2Mat(hand_to_world, tilt)
-    hand_to_world = hand_to_world.reshape(3, 3)
-    rest = hand_to_world @ target_local
 
+def _add_ball(spec: mujoco.MjSpec, options: SceneOptions, pos: np.ndarray) -> mujoco.MjsBody:
     ball_tex = spec.add_texture(
         name="ball",
         type=mujoco.mjtTexture.mjTEXTURE_CUBE,
@@ -189,7 +314,7 @@ def build_scene(options: SceneOptions | None = None) -> Scene:
         height=64,
     )
     spec.add_material(name="ball", textures=["", ball_tex.name])
-    ball = world.add_body(name="ball", pos=rest)
+    ball = spec.worldbody.add_body(name="ball", pos=pos)
     ball.add_freejoint(name="ball")
     ball.add_geom(
         name="ball",
@@ -202,25 +327,25 @@ def build_scene(options: SceneOptions | None = None) -> Scene:
         contype=3,
         conaffinity=3,
     )
+    return ball
 
-    world.add_camera(
-        name="side",
-        pos=[0.08, -0.42, 0.22],
-        xyaxes=[1, 0, 0, 0, 0.45, 0.89],
-    )
 
-    _add_sensors(spec)
+def _compile(spec: mujoco.MjSpec, attached: bool = False) -> mujoco.MjModel:
     try:
-        model = spec.compile()
+        if attached:  # the hand was attached with an empty prefix (see panda.attach_hand)
+            with panda.quiet_empty_prefix():
+                return spec.compile()
+        return spec.compile()
     except Exception as exc:
         raise ModelLoadError(f"scene does not compile: {str(exc).splitlines()[0]}") from exc
 
-    scene = Scene(model=model, options=options, ball_rest_pos=rest, hand_to_world=hand_to_world)
+
+def _locate(scene: Scene) -> None:
+    model = scene.model
     scene.sensors = _sensor_slices(model)
     jnt = model.joint("ball")
     scene.ball_qpos = slice(jnt.qposadr[0], jnt.qposadr[0] + 7)
     scene.ball_qvel = slice(jnt.dofadr[0], jnt.dofadr[0] + 6)
-    return scene
 
 
 def _add_sensors(spec: mujoco.MjSpec) -> None:
@@ -241,6 +366,17 @@ def _add_sensors(spec: mujoco.MjSpec) -> None:
         )
 
 
+def _add_arm_sensors(spec: mujoco.MjSpec) -> None:
+    """Positions, then velocities, of the arm's actuated joints (after the hand's sensors)."""
+    joint = mujoco.mjtObj.mjOBJ_JOINT
+    for kind, names in (
+        (mujoco.mjtSensor.mjSENS_JOINTPOS, ARM_QPOS_SENSORS),
+        (mujoco.mjtSensor.mjSENS_JOINTVEL, ARM_QVEL_SENSORS),
+    ):
+        for name, sensor in zip(panda.ACTUATED_JOINTS, names, strict=True):
+            spec.add_sensor(name=sensor, type=kind, objtype=joint, objname=name)
+
+
 def _sensor_slices(model: mujoco.MjModel) -> dict[str, slice]:
     out: dict[str, slice] = {}
     for i in range(model.nsensor):
@@ -251,6 +387,9 @@ def _sensor_slices(model: mujoco.MjModel) -> dict[str, slice]:
     out["hand_qpos"] = slice(first.start, last.stop)
     first, last = out[f"qd_{ACTUATOR_NAMES[0]}"], out[f"qd_{ACTUATOR_NAMES[-1]}"]
     out["hand_qvel"] = slice(first.start, last.stop)
+    if ARM_QPOS_SENSORS[0] in out:  # the arm's actuated joints, likewise
+        out["arm_qpos"] = slice(out[ARM_QPOS_SENSORS[0]].start, out[ARM_QPOS_SENSORS[-1]].stop)
+        out["arm_qvel"] = slice(out[ARM_QVEL_SENSORS[0]].start, out[ARM_QVEL_SENSORS[-1]].stop)
     return out
 
 

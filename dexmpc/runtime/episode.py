@@ -29,6 +29,8 @@ from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop
 from dexmpc.tasks.base import EpisodeLog
 from dexmpc.tasks.registry import get_task_class, make_task
 
+DEFAULT_DURATION_S = 120.0  # simulated seconds when neither the caller nor the task says
+
 # on_progress(simulated seconds so far, total simulated seconds)
 ProgressCallback = Callable[[float, float], None]
 
@@ -127,7 +129,7 @@ def run_task(
     task_name: str,
     *,
     axis: str | None,
-    duration: float,
+    duration: float | None,
     seed: int,
     model: str = "ours",
     model_path: str | None = None,
@@ -146,6 +148,8 @@ def run_task(
 ) -> tuple[dict, EpisodeLog]:
     """Run `task_name` for `duration` simulated seconds; return ``(result, log)``.
 
+    duration: simulated seconds; None: the task's ``max_duration`` (catching: time enough for all
+      its throws; the run ends when they are done), or DEFAULT_DURATION_S for tasks without one.
     axis: the task's ``axis`` option (None: the task's default; tasks without an axis reject it).
     weights_path: a weights TOML merged over the task's default cost.
     realtime: planner in a thread on the wall clock instead of one iteration per control step.
@@ -168,7 +172,7 @@ def run_task(
     EpisodeInterrupted on Ctrl-C.
     """
     cls = get_task_class(task_name)  # bad names fail before anything is built
-    if not isinstance(duration, int | float) or not math.isfinite(duration) or duration <= 0:
+    if duration is not None and (not isinstance(duration, int | float) or not math.isfinite(duration) or duration <= 0):
         raise ConfigError(f"duration must be a positive, finite number of seconds (got {duration})")
     if model != "official" and model_path:
         raise ConfigError("a model path is only used with the official model (--model official)")
@@ -183,6 +187,8 @@ def run_task(
     if axis is not None:
         options["axis"] = axis
     task = make_task(task_name, scene, cost, **options)
+    if duration is None:
+        duration = float(getattr(task, "max_duration", DEFAULT_DURATION_S))
     planner_config = task.planner_defaults
     config = {
         "task": task_name,
@@ -260,9 +266,14 @@ def run_task(
         result = _result(task_name, metrics, config, timing, video, elapsed, interrupted=True)
         loop.log.frames = frames
         raise EpisodeInterrupted(to_jsonable(result), loop.log)
-    timing = _timing(duration, episode.wall_time_s, episode.plan_times_s, episode.planner_iterations)
+    simulated = float(duration)
+    iterations = episode.planner_iterations
+    if len(episode.log.times) < round(duration * CONTROL_HZ):  # the task ended the episode early
+        simulated = float(loop.plant.time)
+        iterations = iterations if realtime else len(episode.log.times)
+    timing = _timing(simulated, episode.wall_time_s, episode.plan_times_s, iterations)
     timing["render_s"] = render_s[0]
-    result = _result(task_name, episode.metrics, config, timing, video, float(duration), interrupted=False)
+    result = _result(task_name, episode.metrics, config, timing, video, simulated, interrupted=False)
     episode.log.frames = frames
     return to_jsonable(result), episode.log
 

@@ -1,0 +1,163 @@
+"""`dexmpc eval`: run every task with its default (or given) weights and compare with the paper.
+
+    dexmpc eval [--tasks rolling,flipping,flipping_arm,catching] [--duration 600] [--seed 0]
+                [--out DIR] [--workers N] [--weights TASK=FILE ...] [--throws 100]
+
+Outputs in --out (see dexmpc.runtime.evaluate): results.json, eval.json, results.md and PNG plots.
+Ctrl-C stops the running episodes, writes the finished ones' results and exits with 130.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+
+from rich.console import Console
+from rich.table import Table
+
+PROG = "dexmpc"
+EXIT_INTERRUPTED = 130
+DEFAULT_OUT = os.path.join("runs", "eval")
+
+
+def _positive_seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive, finite number of seconds (got {text!r})")
+    return value
+
+
+def _at_least_one(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1 (got {value})")
+    return value
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    from dexmpc.runtime.evaluate import DEFAULT_EVAL_DURATION_S, EVAL_TASKS
+
+    parser = subparsers.add_parser(
+        "eval",
+        help="run every task with its default weights and compare with the paper's Table III",
+        description=(
+            "Run each task with its default weights (or --weights TASK=FILE) in lock-step: rolling about all "
+            "six axes (episodes rolling_+x ... rolling_-z), flipping, flipping on the arm, catching. Episodes run "
+            "in parallel worker processes, one core each. Writes to --out: results.json (each episode's "
+            "`dexmpc run --json` object), eval.json (machine, timing), results.md (a table like the paper's "
+            "Table III with the paper's numbers) and PNG plots."
+        ),
+        allow_abbrev=False,
+    )
+    parser.add_argument(
+        "--tasks",
+        default=",".join(EVAL_TASKS),
+        help=f"comma-separated tasks (default: {','.join(EVAL_TASKS)})",
+    )
+    parser.add_argument(
+        "--duration",
+        metavar="S",
+        type=_positive_seconds,
+        help=f"simulated seconds per episode (default: {DEFAULT_EVAL_DURATION_S:g}; "
+        "catching: until all throws are done)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="random seed of every episode (default: 0)")
+    parser.add_argument("--out", metavar="DIR", default=DEFAULT_OUT, help=f"output folder (default: {DEFAULT_OUT})")
+    parser.add_argument(
+        "--workers", metavar="N", type=_at_least_one, help="episodes at a time, one process each (default: CPU count)"
+    )
+    parser.add_argument(
+        "--weights",
+        metavar="TASK=FILE",
+        action="append",
+        default=[],
+        help="weights TOML merged over TASK's defaults (rolling: all axes); repeat for several tasks",
+    )
+    parser.add_argument("--throws", metavar="N", type=_at_least_one, default=100, help="catching throws (default: 100)")
+    parser.set_defaults(func=run)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    from dexmpc.runtime.evaluate import (
+        duration_text,
+        machine_info,
+        parse_tasks,
+        parse_weights,
+        plan_episodes,
+        prepare_out,
+        run_episodes,
+        write_outputs,
+    )
+
+    tasks = parse_tasks(args.tasks)
+    weights = parse_weights(args.weights)
+    specs = plan_episodes(tasks, duration=args.duration, seed=args.seed, weights=weights, throws=args.throws)
+    out = prepare_out(args.out)
+    workers = min(args.workers or os.cpu_count() or 1, len(specs))
+    machine = machine_info()
+    settings = {
+        "tasks": tasks,
+        "duration_s": args.duration,
+        "duration_text": duration_text(args.duration, tasks, args.throws),
+        "seed": args.seed,
+        "throws": args.throws,
+        "workers": workers,
+        "weights": weights,
+        "out": str(out),
+    }
+    print(
+        f"{PROG}: eval: {len(specs)} episodes ({', '.join(s.name for s in specs)}), {workers} at a time, "
+        f"{settings['duration_text']} each -> {out}",
+        file=sys.stderr,
+        flush=True,
+    )
+
+    def on_done(name: str, entry: dict, finished: int, total: int) -> None:
+        if "error" in entry:
+            what = f"FAILED: {entry['error']}"
+        else:
+            timing = entry.get("timing") or {}
+            rtf = timing.get("realtime_factor")
+            what = f"done in {timing.get('wall_time_s', 0.0):.1f} s" + (
+                f" (real-time factor {rtf:.3g})" if rtf is not None else ""
+            )
+        print(f"{PROG}: [{finished}/{total}] {name} {what}", file=sys.stderr, flush=True)
+
+    outcome = run_episodes(specs, workers=workers, on_done=on_done)
+    paths = write_outputs(out, outcome, settings, machine)
+    if outcome.interrupted:
+        done = len(outcome.results)
+        print(
+            f"{PROG}: interrupted: {done}/{len(specs)} episodes finished; their results are in {paths['results.json']}",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
+    _print_summary(outcome, paths, Console())
+    return 0
+
+
+def _print_summary(outcome, paths: dict, console: Console) -> None:
+    from dexmpc.runtime.evaluate import summary_cell
+
+    table = Table(title="dexmpc eval", header_style="bold")
+    table.add_column("episode")
+    table.add_column("result")
+    table.add_column("real-time factor", justify="right")
+    for spec in outcome.specs:
+        entry = outcome.results.get(spec.name)
+        rtf = ((entry or {}).get("timing") or {}).get("realtime_factor")
+        table.add_row(spec.name, summary_cell(entry), f"{rtf:.3g}" if rtf is not None else "-")
+    console.print(table)
+    failed = outcome.failed()
+    if failed:
+        console.print(f"[red]{len(failed)} failed:[/red] {', '.join(failed)} (errors in {paths['results.json']})")
+    console.print(f"results: {paths['results.md']}  {paths['results.json']}")

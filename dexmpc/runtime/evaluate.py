@@ -1,0 +1,570 @@
+"""`dexmpc eval`: every task with its default (or given) weights, side by side with the paper.
+
+`plan_episodes` turns the task list into episodes (rolling: one per axis, named ``rolling_+x`` ...
+``rolling_-z``; every other task: one episode named after it). `run_episodes` runs them in worker
+processes (a spawn-context ProcessPoolExecutor; each episode single-threaded, nthread=1) and keeps
+going when one fails. `write_outputs` writes, into the output folder:
+
+* ``results.json``: {episode name: the object ``dexmpc run --json`` writes}; a failed episode maps
+  to {"task", "episode", "error"}; an unfinished one (Ctrl-C) is left out;
+* ``eval.json``: the settings, the machine (CPU count, processor, load average at the start and
+  the end) and each episode's status, wall time and real-time factor;
+* ``results.md``: a table shaped like the paper's Table III, our numbers beside the paper's, then
+  the episodes' timing and the machine;
+* PNG plots: ``ball_height_<episode>.png`` (flipping tasks), ``rotation_rolling.png`` (all rolling
+  axes) and ``cost_terms_<episode>.png`` (every finished episode).
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import os
+import signal
+import time as wallclock
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dexmpc.cost.weights import ConfigError, load_cost_config
+from dexmpc.tasks.base import TaskError
+from dexmpc.tasks.registry import get_task_class
+
+EVAL_TASKS: tuple[str, ...] = ("rolling", "flipping", "flipping_arm", "catching")
+DEFAULT_EVAL_DURATION_S = 600.0
+ROLLING_AXES: tuple[str, ...] = ("+x", "-x", "+y", "-y", "+z", "-z")
+
+# The paper's Table III (simulation with the exhaustive-search weights, simulation with the
+# evolutionary (VLM) weights, the real hand) and, for rolling, the per-axis simulation results of
+# Section IV-B-1 ("omega_x = 0.96 rad/s ..., without the ball falling off"). The text gives the
+# evolutionary rolling result as -omega_x = 0.97 rad/s with 0.6 drops/min; Table III says 0.99 rad/s.
+PAPER_TABLE: dict[str, tuple[str, str, str, str]] = {
+    # task: (row label, sim optimal weights, sim evol. weights, real)
+    "rolling": ("Ball rolling", "1 rad/s, no drops", "0.99 rad/s, 0.6 drops/min", "0.35 rad/s, occasional drops"),
+    "flipping": (
+        "Ball flipping",
+        "9.6 cm, 48 flips/min, 1 drop/min",
+        "14 cm, 91 flips/min, 33 drops/min",
+        "frequent drops",
+    ),
+    "flipping_arm": (
+        "Ball flipping (robot arm)",
+        "11.4 cm, 100 flips/min, no drops",
+        "not investigated",
+        "not feasible",
+    ),
+    "catching": ("Ball catching", "not investigated", "not investigated", "67 % (24/36)"),
+}
+PAPER_ROLLING_AXES: dict[str, float] = {"+x": 0.96, "-x": 0.97, "+y": 0.96, "-y": 0.96, "+z": 1.01, "-z": 0.99}
+PAPER_ROLLING_EVOL_AXIS = ("-x", "0.97 rad/s, 0.6 drops/min")
+
+DoneCallback = Callable[[str, dict, int, int], None]  # (episode name, its entry, finished, total)
+EpisodeFn = Callable[["EpisodeSpec"], dict]  # runs in a worker: {"result": ..., "series": ...}
+
+
+# --- what to run ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    name: str
+    task: str
+    duration: float | None  # None: the task's max_duration (catching: until all throws are done)
+    seed: int = 0
+    axis: str | None = None
+    weights_path: str | None = None
+    task_options: dict = field(default_factory=dict)
+
+
+def parse_tasks(text: str) -> list[str]:
+    """``"rolling, flipping"`` -> ["rolling", "flipping"]: registered names, duplicates dropped;
+    TaskError (one line, listing the valid names) for an unknown one."""
+    names: list[str] = []
+    for part in text.split(","):
+        name = part.strip()
+        if name and name not in names:
+            get_task_class(name)
+            names.append(name)
+    if not names:
+        raise TaskError(f"no task given; choose from {', '.join(EVAL_TASKS)}")
+    return names
+
+
+def parse_weights(items: Iterable[str]) -> dict[str, str]:
+    """``["rolling=w.toml", ...]`` -> {"rolling": "w.toml"}; ConfigError for a malformed item."""
+    out: dict[str, str] = {}
+    for item in items:
+        task, sep, path = item.partition("=")
+        task, path = task.strip(), path.strip()
+        if not sep or not task or not path:
+            raise ConfigError(f"--weights expects TASK=FILE (got {item!r})")
+        if task in out:
+            raise ConfigError(f"--weights given twice for task {task!r}")
+        out[task] = path
+    return out
+
+
+def plan_episodes(
+    tasks: Sequence[str],
+    *,
+    duration: float | None = None,
+    seed: int = 0,
+    weights: Mapping[str, str] | None = None,
+    throws: int = 100,
+) -> list[EpisodeSpec]:
+    """The episodes for `tasks`. duration None: DEFAULT_EVAL_DURATION_S, and catching runs until
+    its `throws` throws are done. Weights files are read here, so a bad one fails before any run."""
+    weights = dict(weights or {})
+    for task in tasks:
+        get_task_class(task)
+    unknown = sorted(set(weights) - set(tasks))
+    if unknown:
+        raise ConfigError(
+            f"--weights names task(s) {', '.join(unknown)} that are not evaluated (tasks: {', '.join(tasks)})"
+        )
+    resolved: dict[str, str] = {}
+    for task, path in weights.items():
+        load_cost_config(path, get_task_class(task).default_cost)  # ConfigError with the reason
+        resolved[task] = str(Path(path).expanduser().resolve())
+    specs: list[EpisodeSpec] = []
+    for task in tasks:
+        common = {"seed": int(seed), "weights_path": resolved.get(task)}
+        if task == "rolling":
+            for axis in ROLLING_AXES:
+                specs.append(
+                    EpisodeSpec(f"rolling_{axis}", task, duration or DEFAULT_EVAL_DURATION_S, axis=axis, **common)
+                )
+        elif task == "catching":
+            specs.append(EpisodeSpec(task, task, duration, task_options={"throws": int(throws)}, **common))
+        else:
+            specs.append(EpisodeSpec(task, task, duration or DEFAULT_EVAL_DURATION_S, **common))
+    return specs
+
+
+# --- one episode, in a worker ---------------------------------------------------------------
+
+
+def _worker_init() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def episode_series(task: str, result: dict, log) -> dict:
+    """What the plots need from an episode's log, as arrays: times, drop times, the per-term
+    costs that are ever non-zero, and the ball's height (flipping tasks) or its rotation angle
+    about the target axis (rolling)."""
+    from dexmpc.media.plots import rotation_angle, term_cost_series
+    from dexmpc.models.scene import SceneOptions, build_scene
+    from dexmpc.tasks.flipping import FlippingTask
+    from dexmpc.tasks.rolling import AXES, RollingTask
+
+    cls = get_task_class(task)
+    times = np.asarray(log.times, dtype=float)
+    series: dict = {
+        "times": times,
+        "drop_times": [float(t) for t in log.drop_times],
+        "terms": term_cost_series(log.term_costs),
+    }
+    if not (issubclass(cls, FlippingTask | RollingTask) and len(times)):
+        return series
+    scene = build_scene(SceneOptions(**cls.scene_overrides))  # the same sensor layout as the run's
+    data = log.array()
+    options = result["config"]["task_options"]
+    if issubclass(cls, FlippingTask):
+        series["ball_height"] = scene.sensor(data, "ball_pos")[:, 2].copy()
+        series["target_height"] = options.get("target_height_m")
+    else:
+        axis = options.get("axis", "-y")
+        series["axis"] = axis
+        series["rotation_angle"] = rotation_angle(times, scene.sensor(data, "ball_angvel") @ AXES[axis])
+    return series
+
+
+def run_episode(spec: EpisodeSpec) -> dict:
+    """Run one episode (single-threaded); {"result": the `run --json` object, "series": plot data}."""
+    from dexmpc.runtime.episode import run_task
+
+    result, log = run_task(
+        spec.task,
+        axis=spec.axis,
+        duration=spec.duration,
+        seed=spec.seed,
+        weights_path=spec.weights_path,
+        nthread=1,
+        task_options=dict(spec.task_options) or None,
+    )
+    return {"result": result, "series": episode_series(spec.task, result, log)}
+
+
+# --- many episodes, in parallel ---------------------------------------------------------------
+
+
+@dataclass
+class EvalOutcome:
+    specs: list[EpisodeSpec]
+    results: dict[str, dict] = field(default_factory=dict)  # name -> run result or failure
+    series: dict[str, dict] = field(default_factory=dict)  # name -> plot data (finished ones)
+    interrupted: bool = False
+    wall_time_s: float = 0.0
+
+    @property
+    def not_finished(self) -> list[str]:
+        return [s.name for s in self.specs if s.name not in self.results]
+
+    def failed(self) -> list[str]:
+        return [name for name, r in self.results.items() if "error" in r]
+
+
+def _one_line(text: object) -> str:
+    return " ".join(str(text).split())
+
+
+def _failure(spec: EpisodeSpec, exc: BaseException) -> dict:
+    message = _one_line(exc) or "no message"
+    return {"task": spec.task, "episode": spec.name, "error": f"{type(exc).__name__}: {message}"[:500]}
+
+
+def _kill_workers(pool: ProcessPoolExecutor) -> None:
+    # the executor has no public way to stop a running task: end its worker processes
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        if process.is_alive():
+            process.terminate()
+
+
+def _run_round(
+    specs: Sequence[EpisodeSpec],
+    workers: int,
+    outcome: EvalOutcome,
+    on_done: DoneCallback | None,
+    isolated: bool,
+    episode_fn: EpisodeFn,
+) -> list[EpisodeSpec]:
+    """Run `specs`, `workers` at a time: in one shared pool, or (isolated) each in a pool of its own
+    so that a crash is that episode's alone. Returns the specs a dead worker left undone in the
+    shared pool (the crashed one, those running beside it and those not yet started)."""
+    ctx = mp.get_context("spawn")
+    queue = list(specs)
+    futures: dict[Future, tuple[EpisodeSpec, ProcessPoolExecutor]] = {}
+    shared: ProcessPoolExecutor | None = None
+    left: list[EpisodeSpec] = []
+
+    def new_pool(size: int) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(max_workers=size, mp_context=ctx, initializer=_worker_init)
+
+    def submit() -> None:
+        nonlocal shared
+        while queue and len(futures) < workers and not left:
+            spec = queue.pop(0)
+            if isolated:
+                pool = new_pool(1)
+            else:
+                shared = shared or new_pool(workers)
+                pool = shared
+            futures[pool.submit(episode_fn, spec)] = (spec, pool)
+
+    try:
+        submit()
+        while futures:
+            done, _ = wait(list(futures), return_when=FIRST_COMPLETED)
+            for future in done:
+                spec, pool = futures.pop(future)
+                if isolated:
+                    pool.shutdown(wait=False)
+                try:
+                    reply = future.result()
+                except BrokenProcessPool as exc:
+                    if not isolated:  # which episode crashed is unknown: all in flight fail alike
+                        left.append(spec)
+                        continue
+                    entry = _failure(spec, RuntimeError(f"the worker process died ({_one_line(exc)})"))
+                except Exception as exc:
+                    entry = _failure(spec, exc)
+                else:
+                    entry = reply["result"]
+                    outcome.series[spec.name] = reply["series"]
+                outcome.results[spec.name] = entry
+                if on_done is not None:
+                    on_done(spec.name, entry, len(outcome.results), len(outcome.specs))
+            submit()
+        return left + queue
+    except BaseException:
+        for _spec, pool in futures.values():
+            _kill_workers(pool)
+        raise
+    finally:
+        for _spec, pool in futures.values():
+            pool.shutdown(wait=False, cancel_futures=True)
+        if shared is not None:
+            shared.shutdown(wait=False, cancel_futures=True)
+
+
+def run_episodes(
+    specs: Sequence[EpisodeSpec],
+    workers: int | None = None,
+    on_done: DoneCallback | None = None,
+    episode_fn: EpisodeFn | None = None,
+) -> EvalOutcome:
+    """Run every episode, `workers` at a time (default: CPU count). A failing episode is recorded
+    with its error and the others go on; on Ctrl-C the running ones are stopped and the outcome
+    (``interrupted`` True) holds the finished ones. episode_fn: a picklable module-level stand-in
+    for `run_episode` (tests)."""
+    episode_fn = episode_fn or run_episode
+    workers = max(1, int(workers or os.cpu_count() or 1))
+    outcome = EvalOutcome(list(specs))
+    start = wallclock.perf_counter()
+    try:
+        pending = _run_round(specs, min(workers, max(1, len(specs))), outcome, on_done, False, episode_fn)
+        if pending:  # a worker died and broke the shared pool: rerun those, one process each
+            _run_round(pending, min(workers, len(pending)), outcome, on_done, True, episode_fn)
+    except KeyboardInterrupt:
+        outcome.interrupted = True
+    outcome.wall_time_s = wallclock.perf_counter() - start
+    return outcome
+
+
+# --- outputs ----------------------------------------------------------------------------------
+
+
+def machine_info() -> dict:
+    from dexmpc.runtime.bench import machine_info as bench_machine_info
+
+    info = bench_machine_info(1)
+    info["nthread_per_episode"] = info.pop("nthread")
+    return info
+
+
+def _load_average() -> list[float] | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def _num(value: object, digits: int) -> str:
+    if not isinstance(value, int | float) or not math.isfinite(value):
+        return "-"
+    return f"{value:.{digits}f}"
+
+
+def _ours(task: str, metrics: Mapping[str, float]) -> str:
+    """Our metrics in the paper's wording."""
+    if "rotational_velocity_rad_s" in metrics:
+        return (
+            f"{_num(metrics['rotational_velocity_rad_s'], 2)} rad/s, "
+            f"{_num(metrics.get('drops_per_minute'), 1)} drops/min"
+        )
+    if "flips_per_minute" in metrics:
+        return (
+            f"{_num(100 * metrics.get('flip_height_m', 0.0), 1)} cm, {_num(metrics['flips_per_minute'], 1)} flips/min, "
+            f"{_num(metrics.get('drops_per_minute'), 1)} drops/min"
+        )
+    if "catch_success_rate" in metrics:
+        n, k = int(metrics.get("throws", 0)), int(metrics.get("catches", 0))
+        return (
+            f"{_num(100 * metrics['catch_success_rate'], 0)} % ({k}/{n}), 95 % CI "
+            f"{_num(100 * metrics.get('ci95_low', 0.0), 0)}-{_num(100 * metrics.get('ci95_high', 1.0), 0)} %"
+        )
+    return ", ".join(f"{k}={v:.4g}" for k, v in metrics.items() if isinstance(v, int | float))
+
+
+def summary_cell(entry: Mapping | None) -> str:
+    if entry is None:
+        return "not finished"
+    if "error" in entry:
+        return "failed: " + _one_line(entry["error"])[:120].replace("|", "/")
+    return _ours(entry.get("task", ""), entry.get("metrics") or {}) + (
+        " (interrupted)" if entry.get("interrupted") else ""
+    )
+
+
+def _rolling_summary(entries: list[dict]) -> str:
+    ok = [e for e in entries if "error" not in e and e.get("metrics")]
+    if not ok:
+        return "failed" if entries else "not finished"
+    speed = float(np.mean([e["metrics"]["rotational_velocity_rad_s"] for e in ok]))
+    drops = float(np.mean([e["metrics"]["drops_per_minute"] for e in ok]))
+    return f"{speed:.2f} rad/s, {drops:.1f} drops/min (mean of {len(ok)}/{len(ROLLING_AXES)} axes)"
+
+
+def results_markdown(outcome: EvalOutcome, settings: Mapping, machine: Mapping, plots: Sequence[str]) -> str:
+    names = [s.name for s in outcome.specs]
+    tasks = list(dict.fromkeys(s.task for s in outcome.specs))
+    header = (
+        "| Task | Ours (sim) | Paper sim (optimal weights) | Paper sim (evol. weights) | Paper real (optimal weights) |"
+    )
+    lines = [
+        "# dexmpc eval: results beside the paper's Table III",
+        "",
+        f"Simulated time per episode: {settings['duration_text']}; seed {settings['seed']}; our hand model; "
+        "lock-step planning (one planner iteration per 1/30 s of simulated time); weights: "
+        + (", ".join(f"{t}={p}" for t, p in settings["weights"].items()) or "the tasks' defaults (the paper's)")
+        + ".",
+        "",
+        header,
+        "|---|---|---|---|---|",
+    ]
+    for task in [*PAPER_TABLE, *[t for t in tasks if t not in PAPER_TABLE]]:
+        label, optimal, evol, real = PAPER_TABLE.get(task, (task, "-", "-", "-"))
+        if task not in tasks:
+            lines.append(f"| {label} | not run | {optimal} | {evol} | {real} |")
+            continue
+        if task == "rolling":
+            entries = [outcome.results[n] for n in names if n.startswith("rolling_") and n in outcome.results]
+            lines.append(f"| {label} | {_rolling_summary(entries)} | {optimal} | {evol} | {real} |")
+            for axis in ROLLING_AXES:
+                name = f"rolling_{axis}"
+                if name not in names:
+                    continue
+                evol_axis = PAPER_ROLLING_EVOL_AXIS[1] if axis == PAPER_ROLLING_EVOL_AXIS[0] else "-"
+                lines.append(
+                    f"| &nbsp;&nbsp;{name} | {summary_cell(outcome.results.get(name))} | "
+                    f"{PAPER_ROLLING_AXES[axis]:.2f} rad/s, no drops | {evol_axis} | - |"
+                )
+            continue
+        lines.append(f"| {label} | {summary_cell(outcome.results.get(task))} | {optimal} | {evol} | {real} |")
+    lines += [
+        "",
+        "Paper: Table III; per-axis rolling from Section IV-B-1 (the text gives the evolutionary rolling "
+        "result as -omega_x = 0.97 rad/s with 0.6 drops/min, Table III as 0.99 rad/s). The paper's catching "
+        "was on the real hand only: 24 of 36 human throws; ours uses the seeded throw distribution of "
+        "`dexmpc.tasks.catching.ThrowDistribution`. Flip heights are the mean apex of the counted flips "
+        "above the palm's resting point.",
+        "",
+        "## Episodes",
+        "",
+        "| Episode | Status | Simulated s | Wall s | Real-time factor | Median plan ms |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name in names:
+        entry = outcome.results.get(name)
+        if entry is None:
+            lines.append(f"| {name} | not finished | - | - | - | - |")
+        elif "error" in entry:
+            lines.append(f"| {name} | failed | - | - | - | - |")
+        else:
+            timing = entry.get("timing") or {}
+            lines.append(
+                f"| {name} | ok | {_num(entry.get('simulated_s'), 1)} | {_num(timing.get('wall_time_s'), 1)} | "
+                f"{_num(timing.get('realtime_factor'), 3)} | {_num(timing.get('median_plan_ms'), 1)} |"
+            )
+    lines += [
+        "",
+        "## Machine",
+        "",
+        f"- processor: {machine.get('processor')}",
+        f"- CPUs: {machine.get('cpu_count')} ({machine.get('usable_cpus')} usable); "
+        f"{settings['workers']} worker processes, {machine.get('nthread_per_episode')} rollout thread per episode",
+        f"- load average (1, 5, 15 min): {machine.get('load_average')} at the start, "
+        f"{machine.get('load_average_end')} at the end",
+        f"- {machine.get('platform')}; Python {machine.get('python')}; MuJoCo {machine.get('mujoco')}",
+        f"- wall time: {settings['wall_time_s']:.1f} s"
+        + ("; interrupted (Ctrl-C): unfinished episodes are missing" if outcome.interrupted else ""),
+    ]
+    if plots:
+        lines += ["", "## Plots", "", *[f"- [{p}]({p})" for p in plots]]
+    return "\n".join(lines) + "\n"
+
+
+def write_plots(out: Path, outcome: EvalOutcome) -> list[str]:
+    """The PNGs for the finished episodes; returns their file names."""
+    from dexmpc.media.plots import plot_ball_height, plot_rotation, plot_term_costs
+    from dexmpc.tasks.flip_metrics import LEAVE_HEIGHT
+
+    written: list[str] = []
+    rotation: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for spec in outcome.specs:
+        series = outcome.series.get(spec.name)
+        if series is None:
+            continue
+        times = series["times"]
+        if "ball_height" in series:
+            path = plot_ball_height(
+                out / f"ball_height_{spec.name}.png",
+                times,
+                series["ball_height"],
+                title=f"{spec.name}: ball height above the palm",
+                target=series.get("target_height"),
+                leave_height=LEAVE_HEIGHT,
+                drop_times=series["drop_times"],
+            )
+            written.append(path.name)
+        if "rotation_angle" in series:
+            rotation[spec.name] = (times, series["rotation_angle"])
+        path = plot_term_costs(
+            out / f"cost_terms_{spec.name}.png", times, series["terms"], title=f"{spec.name}: cost per term"
+        )
+        written.append(path.name)
+    if rotation:
+        from dexmpc.tasks.rolling import DESIRED_SPEED
+
+        path = plot_rotation(
+            out / "rotation_rolling.png",
+            rotation,
+            desired_speed=DESIRED_SPEED,
+            title="rolling: ball rotation about each target axis",
+        )
+        written.append(path.name)
+    return written
+
+
+def prepare_out(out: str | Path) -> Path:
+    """Create the output folder (ConfigError if it cannot be)."""
+    out = Path(out).expanduser()
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"cannot write results to {out}: it is a file")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"cannot create {out}: {exc.strerror or exc}") from None
+    return out
+
+
+def write_outputs(out: Path, outcome: EvalOutcome, settings: dict, machine: dict) -> dict[str, Path]:
+    """results.json, eval.json, results.md and the plots in `out`; returns the paths by kind."""
+    from dexmpc.runtime.episode import write_json
+
+    machine = {**machine, "load_average_end": _load_average()}
+    settings = {**settings, "wall_time_s": outcome.wall_time_s}
+    ordered = {s.name: outcome.results[s.name] for s in outcome.specs if s.name in outcome.results}
+    paths = {"results.json": write_json(out / "results.json", ordered)}
+    plots = write_plots(out, outcome)
+    episodes = {}
+    for spec in outcome.specs:
+        entry = outcome.results.get(spec.name)
+        timing = (entry or {}).get("timing") or {}
+        episodes[spec.name] = {
+            "spec": asdict(spec),
+            "status": "not finished" if entry is None else ("failed" if "error" in entry else "ok"),
+            "error": (entry or {}).get("error"),
+            "simulated_s": (entry or {}).get("simulated_s"),
+            "wall_time_s": timing.get("wall_time_s"),
+            "realtime_factor": timing.get("realtime_factor"),
+        }
+    info = {
+        "settings": settings,
+        "machine": machine,
+        "interrupted": outcome.interrupted,
+        "episodes": episodes,
+        "plots": plots,
+    }
+    paths["eval.json"] = write_json(out / "eval.json", info)
+    md = out / "results.md"
+    try:
+        md.write_text(results_markdown(outcome, settings, machine, plots))
+    except OSError as exc:
+        raise ConfigError(f"cannot write {md}: {exc.strerror or exc}") from None
+    paths["results.md"] = md
+    for name in plots:
+        paths[name] = out / name
+    return paths
+
+
+def duration_text(duration: float | None, tasks: Sequence[str], throws: int) -> str:
+    seconds = f"{duration:g} s" if duration is not None else f"{DEFAULT_EVAL_DURATION_S:g} s"
+    if "catching" in tasks and duration is None:
+        return f"{seconds} (catching: until all {throws} throws are done)"
+    return seconds

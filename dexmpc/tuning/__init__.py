@@ -1,0 +1,1 @@
+"""Cost-weight search: task scores, search spaces, the Optuna study, executors and reports."""
