@@ -154,7 +154,7 @@ def test_held_joints_stay_home_under_random_commands(arm):
             data.ctrl[11:] = rng.uniform(arm.ctrl_low[11:], arm.ctrl_high[11:])
         mujoco.mj_step(m, data)
         worst = max(worst, float(np.max(np.abs(data.qpos[held] - home))))
-    assert worst < 1e-3  # measured 5.4e-4
+    assert worst < 1e-3  # measured 5.0e-4
     assert np.all(np.isfinite(data.qpos))
 
 
@@ -233,6 +233,18 @@ def test_ball_rests_in_the_palm_at_home(arm):
         mujoco.mj_step(m, data)
     assert np.linalg.norm(arm.sensor(data.sensordata, "ball_pos")) < 0.04  # measured 2.6 cm
     assert not task.is_dropped(data.sensordata)
+
+
+def test_a_dropped_ball_goes_back_onto_the_palm_where_it_is_now(arm):
+    m = arm.model
+    data = _at_home(arm)
+    data.ctrl[11:] = arm.ctrl_low[11:]  # move the hand away from home
+    for _ in range(100):
+        mujoco.mj_step(m, data)
+    arm.place_ball(data, np.random.default_rng(0))
+    mujoco.mj_forward(m, data)
+    assert np.linalg.norm(arm.sensor(data.sensordata, "ball_pos")) < 0.005  # within the 3 mm jitter
+    assert np.linalg.norm(data.qpos[arm.ball_qpos][:3] - arm.ball_rest_pos) > 0.05
 
 
 def test_attach_writes_no_log_and_no_warning(tmp_path, monkeypatch):

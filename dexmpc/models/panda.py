@@ -77,8 +77,8 @@ ARM_DAMPING = {"panda_joint4": 65.0, "panda_joint6": 15.0}
 ARM_ARMATURE = 0.1
 # The held joints' equality constraints are soft (time constant clamped to 2 dt = 0.02 s at dt 0.01);
 # a large reflected inertia on those joints keeps the reaction of fast joint 4/6 motion from moving
-# them (< 5e-4 rad with joints 4 and 6 slammed across their command range). They never move, so it
-# changes nothing else.
+# them (about 5e-4 rad with joints 4 and 6 slammed across their command range). They never move, so
+# it changes nothing else.
 HELD_ARMATURE = 10.0
 HELD_DAMPING = 50.0
 # The servos' command range: home +- this (rad), within the joint limits. The planner's noise scales
@@ -203,7 +203,8 @@ def panda_spec() -> ArmSpec:
 
 def menagerie_panda_spec(path: str | Path) -> ArmSpec:
     """The arm of MuJoCo Menagerie's franka_emika_panda/panda.xml, gripper, actuators and
-    keyframes stripped, joints renamed joint1..7 -> panda_joint1..7 (untested offline)."""
+    keyframes stripped, joints renamed joint1..7 -> panda_joint1..7 (offline, checked only against a
+    stand-in with Menagerie's layout: tests/test_panda.py)."""
     path = Path(path).expanduser().resolve()
     if not path.is_file():
         raise ModelLoadError(f"Menagerie Panda model not found: {path}")

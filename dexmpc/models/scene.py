@@ -47,7 +47,7 @@ class SceneOptions:
     # The hand on a Franka Panda (joints 4 and 6 actuated) instead of the fixed mount; tilt_deg
     # then sets the arm's home pose.
     arm: bool = False
-    arm_model_path: str | None = None  # Menagerie's franka_emika_panda/panda.xml (None: our arm)
+    arm_model_path: str | None = None  # with arm: Menagerie's franka_emika_panda/panda.xml (None: ours)
 
 
 @dataclass
