@@ -115,8 +115,8 @@ def run(args: argparse.Namespace) -> int:
         "out": str(out),
     }
     print(
-        f"{PROG}: eval: {len(specs)} episodes ({', '.join(s.name for s in specs)}), {workers} at a time, "
-        f"{settings['duration_text']} each -> {out}",
+        f"{PROG}: eval: {len(specs)} episode(s) ({', '.join(s.name for s in specs)}), {workers} at a time, "
+        f"{settings['duration_text']} -> {out}",
         file=sys.stderr,
         flush=True,
     )

@@ -381,13 +381,13 @@ def summary_cell(entry: Mapping | None) -> str:
     )
 
 
-def _rolling_summary(entries: list[dict]) -> str:
+def _rolling_summary(entries: list[dict], total: int) -> str:
     ok = [e for e in entries if "error" not in e and e.get("metrics")]
     if not ok:
         return "failed" if entries else "not finished"
     speed = float(np.mean([e["metrics"]["rotational_velocity_rad_s"] for e in ok]))
     drops = float(np.mean([e["metrics"]["drops_per_minute"] for e in ok]))
-    return f"{speed:.2f} rad/s, {drops:.1f} drops/min (mean of {len(ok)}/{len(ROLLING_AXES)} axes)"
+    return f"{speed:.2f} rad/s, {drops:.1f} drops/min (mean of {len(ok)}/{total} axes)"
 
 
 def results_markdown(outcome: EvalOutcome, settings: Mapping, machine: Mapping, plots: Sequence[str]) -> str:
@@ -400,9 +400,10 @@ def results_markdown(outcome: EvalOutcome, settings: Mapping, machine: Mapping, 
         "# dexmpc eval: results beside the paper's Table III",
         "",
         f"Simulated time per episode: {settings['duration_text']}; seed {settings['seed']}; our hand model; "
-        "lock-step planning (one planner iteration per 1/30 s of simulated time); weights: "
-        + (", ".join(f"{t}={p}" for t, p in settings["weights"].items()) or "the tasks' defaults (the paper's)")
-        + ".",
+        "lock-step planning (one planner iteration per 1/30 s of simulated time); weights: the tasks' "
+        "defaults (as `dexmpc run TASK` without --weights)"
+        + "".join(f", {t} from {p}" for t, p in settings["weights"].items())
+        + "; each episode's weights are in results.json.",
         "",
         header,
         "|---|---|---|---|---|",
@@ -412,20 +413,24 @@ def results_markdown(outcome: EvalOutcome, settings: Mapping, machine: Mapping, 
         if task not in tasks:
             lines.append(f"| {label} | not run | {optimal} | {evol} | {real} |")
             continue
-        if task == "rolling":
-            entries = [outcome.results[n] for n in names if n.startswith("rolling_") and n in outcome.results]
-            lines.append(f"| {label} | {_rolling_summary(entries)} | {optimal} | {evol} | {real} |")
-            for axis in ROLLING_AXES:
-                name = f"rolling_{axis}"
-                if name not in names:
-                    continue
-                evol_axis = PAPER_ROLLING_EVOL_AXIS[1] if axis == PAPER_ROLLING_EVOL_AXIS[0] else "-"
+        specs = [spec for spec in outcome.specs if spec.task == task]
+        if task != "rolling":
+            for spec in specs:
+                name = label if len(specs) == 1 else f"{label}: {spec.name}"
                 lines.append(
-                    f"| &nbsp;&nbsp;{name} | {summary_cell(outcome.results.get(name))} | "
-                    f"{PAPER_ROLLING_AXES[axis]:.2f} rad/s, no drops | {evol_axis} | - |"
+                    f"| {name} | {summary_cell(outcome.results.get(spec.name))} | {optimal} | {evol} | {real} |"
                 )
             continue
-        lines.append(f"| {label} | {summary_cell(outcome.results.get(task))} | {optimal} | {evol} | {real} |")
+        entries = [outcome.results[spec.name] for spec in specs if spec.name in outcome.results]
+        lines.append(f"| {label} | {_rolling_summary(entries, len(specs))} | {optimal} | {evol} | {real} |")
+        for spec in specs:
+            paper_axis = PAPER_ROLLING_AXES.get(spec.axis or "")
+            paper_axis_text = f"{paper_axis:.2f} rad/s, no drops" if paper_axis is not None else "-"
+            evol_axis = PAPER_ROLLING_EVOL_AXIS[1] if spec.axis == PAPER_ROLLING_EVOL_AXIS[0] else "-"
+            lines.append(
+                f"| &nbsp;&nbsp;{spec.name} | {summary_cell(outcome.results.get(spec.name))} | "
+                f"{paper_axis_text} | {evol_axis} | - |"
+            )
     lines += [
         "",
         "Paper: Table III; per-axis rolling from Section IV-B-1 (the text gives the evolutionary rolling "
@@ -444,7 +449,8 @@ def results_markdown(outcome: EvalOutcome, settings: Mapping, machine: Mapping, 
         if entry is None:
             lines.append(f"| {name} | not finished | - | - | - | - |")
         elif "error" in entry:
-            lines.append(f"| {name} | failed | - | - | - | - |")
+            error = _one_line(entry["error"])[:200].replace("|", "/")
+            lines.append(f"| {name} | failed: {error} | - | - | - | - |")
         else:
             timing = entry.get("timing") or {}
             lines.append(
@@ -564,7 +570,10 @@ def write_outputs(out: Path, outcome: EvalOutcome, settings: dict, machine: dict
 
 
 def duration_text(duration: float | None, tasks: Sequence[str], throws: int) -> str:
-    seconds = f"{duration:g} s" if duration is not None else f"{DEFAULT_EVAL_DURATION_S:g} s"
-    if "catching" in tasks and duration is None:
-        return f"{seconds} (catching: until all {throws} throws are done)"
-    return seconds
+    """How long the episodes run, in words."""
+    if duration is not None:
+        return f"{duration:g} s"
+    parts = [f"{DEFAULT_EVAL_DURATION_S:g} s"] if any(t != "catching" for t in tasks) else []
+    if "catching" in tasks:
+        parts.append(f"catching: until all {throws} throws are done")
+    return parts[0] + (f" ({parts[1]})" if len(parts) > 1 else "")
