@@ -54,7 +54,7 @@ class HandParams:
     palm_width: float = 0.077  # along y
     palm_thickness: float = 0.020
     palm_start_x: float = 0.005  # x of the palm's wrist edge
-    palm_center_x: float = 0.060  # where the ball rests (ball clear of the wrist base)
+    palm_center_x: float = 0.070  # the ball's optimal point (3.5 cm clear of the wrist base)
     knuckle_length: float = 0.014  # strip between the palm and the MCP joints
     # the wrist base (motor housing) behind the palm stands this high above the palm surface
     base_length: float = 0.10
