@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import math
 import sys
 from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
 
+from dexmpc.cli.argtypes import integer, number
 from dexmpc.cost.weights import ConfigError
 from dexmpc.runtime.episode import EpisodeInterrupted
 from dexmpc.tasks.registry import task_names
@@ -52,39 +52,6 @@ _SESSION_OPTIONS = {
     "max_reply_tokens": "max_reply_tokens",
     "nthread": "nthread",
 }
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive, finite number (got {text!r})")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0 (got {text!r})")
-    return value
-
-
-def _int_at_least(low: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"must be >= {low} (got {value})")
-        return value
-
-    return parse
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -125,10 +92,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         help="how the reply schema is requested (openai: json_schema|json_object|none, default json_schema; "
         "anthropic: tool|output_format|none, default tool); replies are always validated locally",
     )
-    p.add_argument("--iterations", type=_int_at_least(1), help="at most this many iterations (default: 4)")
-    p.add_argument("--run-seconds", type=_positive, help="simulated seconds per run (default: 30)")
-    p.add_argument("--video-seconds", type=_positive, help="seconds filmed at the end of each run (default: 10)")
-    p.add_argument("--frames", type=_int_at_least(0), help="frames sent to the proposer per run (default: 10)")
+    p.add_argument("--iterations", type=integer(1), help="at most this many iterations (default: 4)")
+    p.add_argument("--run-seconds", type=number(), help="simulated seconds per run (default: 30)")
+    p.add_argument("--video-seconds", type=number(), help="seconds filmed at the end of each run (default: 10)")
+    p.add_argument("--frames", type=integer(0), help="frames sent to the proposer per run (default: 10)")
     p.add_argument("--frame-size", type=_size, metavar="WxH", help="size of the frames sent (default: 320x240)")
     p.add_argument("--image-format", choices=("jpeg", "png"), help="encoding of the frames sent (default: jpeg)")
     p.add_argument("--video-size", type=_size, metavar="WxH", help="size of the MP4 kept per run (default: 320x240)")
@@ -139,19 +106,17 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument(
         "--resume", action="store_true", help="continue the session in --out after its last finished iteration"
     )
-    p.add_argument("--pause-seconds", type=_non_negative, help="sleep between iterations (paper: 60; default: 0)")
     p.add_argument(
-        "--max-total-tokens", type=_int_at_least(1), help="stop before a call once this many tokens were used"
+        "--pause-seconds", type=number(allow_zero=True), help="sleep between iterations (paper: 60; default: 0)"
     )
-    p.add_argument("--max-total-frames", type=_int_at_least(0), help="frames sent over the whole session, at most")
-    p.add_argument("--max-reply-tokens", type=_int_at_least(64), help="max tokens of one reply (default: 2000)")
-    p.add_argument(
-        "--max-retries", type=_int_at_least(0), default=4, help="SDK retries on 429/5xx/timeouts (default: 4)"
-    )
-    p.add_argument("--timeout", type=_positive, default=120.0, help="seconds per request (default: 120)")
-    p.add_argument("--temperature", type=_non_negative, help="sampling temperature (default: the server's)")
+    p.add_argument("--max-total-tokens", type=integer(1), help="stop before a call once this many tokens were used")
+    p.add_argument("--max-total-frames", type=integer(0), help="frames sent over the whole session, at most")
+    p.add_argument("--max-reply-tokens", type=integer(64), help="max tokens of one reply (default: 2000)")
+    p.add_argument("--max-retries", type=integer(0), default=4, help="SDK retries on 429/5xx/timeouts (default: 4)")
+    p.add_argument("--timeout", type=number(), default=120.0, help="seconds per request (default: 120)")
+    p.add_argument("--temperature", type=number(allow_zero=True), help="sampling temperature (default: the server's)")
     p.add_argument("--keep-going", action="store_true", help="do not stop when the proposer judges a run a success")
-    p.add_argument("--nthread", type=_int_at_least(1), help="rollout threads (default: CPU count)")
+    p.add_argument("--nthread", type=integer(1), help="rollout threads (default: CPU count)")
     p.set_defaults(func=run)
     return p
 

@@ -10,36 +10,17 @@ Ctrl-C stops the running episodes, writes the finished ones' results and exits w
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 
 from rich.console import Console
 from rich.table import Table
 
+from dexmpc.cli.argtypes import integer, positive_seconds
+
 PROG = "dexmpc"
 EXIT_INTERRUPTED = 130
 DEFAULT_OUT = os.path.join("runs", "eval")
-
-
-def _positive_seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive, finite number of seconds (got {text!r})")
-    return value
-
-
-def _at_least_one(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1 (got {value})")
-    return value
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -65,14 +46,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     parser.add_argument(
         "--duration",
         metavar="S",
-        type=_positive_seconds,
+        type=positive_seconds,
         help=f"simulated seconds per episode (default: {DEFAULT_EVAL_DURATION_S:g}; "
         "catching: until all throws are done)",
     )
     parser.add_argument("--seed", type=int, default=0, help="random seed of every episode (default: 0)")
     parser.add_argument("--out", metavar="DIR", default=DEFAULT_OUT, help=f"output folder (default: {DEFAULT_OUT})")
     parser.add_argument(
-        "--workers", metavar="N", type=_at_least_one, help="episodes at a time, one process each (default: CPU count)"
+        "--workers", metavar="N", type=integer(1), help="episodes at a time, one process each (default: CPU count)"
     )
     parser.add_argument(
         "--weights",
@@ -81,7 +62,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         default=[],
         help="weights TOML merged over TASK's defaults (rolling: all axes); repeat for several tasks",
     )
-    parser.add_argument("--throws", metavar="N", type=_at_least_one, default=100, help="catching throws (default: 100)")
+    parser.add_argument("--throws", metavar="N", type=integer(1), default=100, help="catching throws (default: 100)")
     parser.set_defaults(func=run)
     return parser
 

@@ -19,7 +19,6 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import argparse
-import math
 import sys
 import warnings
 from collections.abc import Iterator, Sequence
@@ -30,6 +29,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from dexmpc.cli import adapt_cmd, eval_cmd, search_cmd
+from dexmpc.cli.argtypes import integer, non_negative_seconds, number, positive_seconds
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.official import ModelLoadError
 from dexmpc.planners.predictive_sampling import PlannerConfig
@@ -64,52 +64,8 @@ class _Parser(argparse.ArgumentParser):
 # --- argument types -------------------------------------------------------------------------
 
 
-def _duration(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive, finite number of seconds (got {text!r})")
-    return value
-
-
-def _positive_metres(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive, finite height in metres (got {text!r})")
-    return value
-
-
-def _non_negative_seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number of seconds >= 0 (got {text!r})")
-    return value
-
-
-def _int_in(low: int, high: int | None = None):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-        if value < low or (high is not None and value > high):
-            bounds = f">= {low}" if high is None else f"between {low} and {high}"
-            raise argparse.ArgumentTypeError(f"must be {bounds} (got {value})")
-        return value
-
-    return parse
-
-
 def _ks(text: str) -> list[int]:
-    parse = _int_in(*K_LIMITS)
+    parse = integer(*K_LIMITS)
     parts = [p.strip() for p in text.split(",") if p.strip()]
     if not parts:
         raise argparse.ArgumentTypeError("give at least one K, e.g. 10,32,64")
@@ -152,14 +108,14 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--axis", help="rolling only: axis in the hand frame, +x -x +y -y +z -z (default: the task's, -y)")
     run.add_argument(
         "--duration",
-        type=_duration,
+        type=positive_seconds,
         help="simulated seconds (default: 120; catching: until all throws are done)",
     )
-    run.add_argument("--throws", metavar="N", type=_int_in(1), help="catching only: number of throws (default: 100)")
+    run.add_argument("--throws", metavar="N", type=integer(1), help="catching only: number of throws (default: 100)")
     run.add_argument(
         "--target-height",
         metavar="M",
-        type=_positive_metres,
+        type=number(what="height in metres"),
         help="flipping tasks only: target flip height in metres above the palm (default: the task's)",
     )
     run.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
@@ -174,7 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--model-path", metavar="PATH", help="the official P0 MJCF (faive_hand.xml)")
     run.add_argument("--weights", metavar="FILE", help="weights TOML merged over the task's defaults")
-    run.add_argument("--nthread", type=_int_in(1), help="rollout threads (default: CPU count)")
+    run.add_argument("--nthread", type=integer(1), help="rollout threads (default: CPU count)")
     run.set_defaults(func=_cmd_run)
 
     bench = commands.add_parser(
@@ -195,18 +151,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     planner.add_argument("--json", metavar="PATH", help="write the results as JSON")
     planner.add_argument("--ks", type=_ks, default=[10, 32, 64], help="candidate counts K (default: 10,32,64)")
-    planner.add_argument("--horizon", type=_int_in(*HORIZON_LIMITS), default=25, help="steps T (default: 25)")
-    planner.add_argument("--iterations", type=_int_in(1), default=60, help="timed iterations per K (default: 60)")
-    planner.add_argument("--nthread", type=_int_in(1), help="rollout threads (default: CPU count)")
+    planner.add_argument("--horizon", type=integer(*HORIZON_LIMITS), default=25, help="steps T (default: 25)")
+    planner.add_argument("--iterations", type=integer(1), default=60, help="timed iterations per K (default: 60)")
+    planner.add_argument("--nthread", type=integer(1), help="rollout threads (default: CPU count)")
     planner.add_argument(
         "--rtf-duration",
-        type=_non_negative_seconds,
+        type=non_negative_seconds,
         default=10.0,
         help="simulated seconds of the lock-step real-time-factor run; 0 skips it (default: 10)",
     )
     planner.add_argument(
         "--warmup",
-        type=_non_negative_seconds,
+        type=non_negative_seconds,
         default=2.0,
         help="closed-loop seconds before timing, for a realistic state (default: 2)",
     )

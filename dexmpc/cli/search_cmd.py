@@ -2,7 +2,7 @@
 
     dexmpc search TASK [--space FILE] [--strategy grid|cmaes|tpe|random] [--budget N] [--duration S]
                        [--seeds N] [--workers N] [--ray ADDRESS] [--storage URL] [--study NAME]
-                       [--out DIR] [--eval-timeout S] [--axis AXIS] [--retry-failed]
+                       [--out DIR] [--eval-timeout S] [--axis AXIS] [--task-option K=V] [--retry-failed]
 
 Running the same command again resumes the search (see dexmpc.tuning.search).
 """
@@ -10,7 +10,6 @@ Running the same command again resumes the search (see dexmpc.tuning.search).
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 from pathlib import Path
@@ -19,39 +18,25 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from dexmpc.cli.argtypes import integer, non_negative_seconds, positive_seconds
+
 PROG = "dexmpc"
 EXIT_INTERRUPTED = 130
 STRATEGIES = ("grid", "cmaes", "tpe", "random")
 
 
-def _positive_seconds(text: str) -> float:
+def _task_option(text: str) -> tuple[str, object]:
+    """KEY=VALUE, VALUE read as a TOML value (20 -> int, 0.5 -> float, anything else a string)."""
+    import tomllib
+
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE (got {text!r})")
     try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive, finite number of seconds (got {text!r})")
-    return value
-
-
-def _timeout(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"must be a number of seconds >= 0, 0 for none (got {text!r})")
-    return value
-
-
-def _at_least_one(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1 (got {value})")
-    return value
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key.strip(), value
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -74,27 +59,27 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     search.add_argument(
         "--budget",
         metavar="N",
-        type=_at_least_one,
+        type=integer(1),
         help="finished evaluations in the study (default: the whole grid; 30 for the optimisers)",
     )
     search.add_argument(
         "--duration",
         metavar="S",
-        type=_positive_seconds,
+        type=positive_seconds,
         default=60.0,
         help="simulated seconds per evaluation (default: 60)",
     )
     search.add_argument(
         "--seeds",
         metavar="N",
-        type=_at_least_one,
+        type=integer(1),
         default=1,
         help="seeds per evaluation (0..N-1); metrics are averaged, then scored (default: 1)",
     )
     search.add_argument(
         "--workers",
         metavar="N",
-        type=_at_least_one,
+        type=integer(1),
         help="evaluations at a time: local processes, one core each (default: CPU count; with --ray: cluster CPUs)",
     )
     search.add_argument(
@@ -110,10 +95,18 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     search.add_argument(
         "--eval-timeout",
         metavar="S",
-        type=_timeout,
+        type=non_negative_seconds,
         help="seconds before an evaluation is stopped and marked failed; 0: none (default: 120 + 5 x duration x seeds)",
     )
     search.add_argument("--axis", help="the task's axis option (rolling: +x -x +y -y +z -z; default: the task's)")
+    search.add_argument(
+        "--task-option",
+        metavar="KEY=VALUE",
+        type=_task_option,
+        action="append",
+        default=[],
+        help="a task option, repeatable (e.g. --task-option throws=20 for catching)",
+    )
     search.add_argument("--retry-failed", action="store_true", help="on resume, run failed evaluations again")
     search.add_argument("--sampler-seed", metavar="N", type=int, default=0, help="seed of the sampler (default: 0)")
     search.set_defaults(func=run)
@@ -165,6 +158,7 @@ def run(args: argparse.Namespace) -> int:
         out=out,
         eval_timeout=args.eval_timeout,
         axis=args.axis,
+        task_options=dict(args.task_option),
         retry_failed=args.retry_failed,
         seed=args.sampler_seed,
     )

@@ -1,0 +1,43 @@
+"""argparse value types shared by the subcommands: one-line messages, no tracebacks."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Callable
+
+
+def number(*, allow_zero: bool = False, what: str = "number") -> Callable[[str], float]:
+    """A finite float > 0 (or >= 0 with allow_zero); `what` names it in the error message."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+            bound = ">= 0" if allow_zero else "> 0"
+            raise argparse.ArgumentTypeError(f"must be a finite {what} {bound} (got {text!r})")
+        return value
+
+    return parse
+
+
+def integer(low: int, high: int | None = None) -> Callable[[str], int]:
+    """An int in [low, high] (no upper bound when high is None)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if value < low or (high is not None and value > high):
+            bounds = f">= {low}" if high is None else f"between {low} and {high}"
+            raise argparse.ArgumentTypeError(f"must be {bounds} (got {value})")
+        return value
+
+    return parse
+
+
+positive_seconds = number(what="number of seconds")
+non_negative_seconds = number(allow_zero=True, what="number of seconds")
