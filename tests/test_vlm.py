@@ -407,6 +407,7 @@ def _env_for_subprocess() -> dict:
 def test_kill_9_mid_iteration_then_resume(tmp_path):
     out = tmp_path / "killed"
     common = ["--run-seconds", "0.5", "--video-seconds", "0.5", "--frames", "2", "--out", str(out), "--nthread", "1"]
+    common.append("--keep-going")  # a run judged a success must not end the loop early here
     proc = subprocess.Popen(
         _cli("--iterations", "3", *common),
         env=_env_for_subprocess(),
