@@ -151,6 +151,8 @@ def test_cli_user_errors(tmp_path, capsys):
     assert "unknown task 'juggling'" in one_error_line(capsys.readouterr().err)
     assert main(["search", "rolling", "--space", str(tmp_path / "missing.toml")]) == 2
     assert "not found" in one_error_line(capsys.readouterr().err)
+    assert main(["search", "rolling", "--task-option", "speed=2", "--out", str(tmp_path / "o0")]) == 2
+    assert "does not take option(s) speed" in one_error_line(capsys.readouterr().err)
     assert main(["search", "rolling", "--strategy", "annealing"]) == 2
     assert "invalid choice" in one_error_line(capsys.readouterr().err)
     space = write_space(tmp_path / "s.toml", SMALL_GRID)
@@ -186,6 +188,7 @@ def test_grid_finds_the_best_and_writes_outputs(tmp_path):
     cost = load_cost_config(out / "best_weights.toml", RollingTask.default_cost)
     assert cost.weights.orientation == 20.0 and cost.weights.hold_ball == 10.0
     assert cost.weights.in_hand == RollingTask.default_cost.weights.in_hand
+    assert main(["run", "rolling", "--weights", str(out / "best_weights.toml"), "--duration", "0.2"]) == 0
     for name in ("ranked.md", "heatmap.png", "scores.png", "search.json"):
         assert (out / name).stat().st_size > 0
     # the same search again runs nothing; a different duration is refused

@@ -444,7 +444,8 @@ def run_search(
                     trial.set_user_attr("fail_reason", "duplicate grid point, skipped")
                     trial.set_user_attr("skipped", True)
                     study.tell(trial, state=TrialState.FAIL)
-                    _enqueue_missing_grid(study, space, done_keys, running, names)
+                    if not _enqueue_missing_grid(study, space, done_keys, running, names):
+                        total = finished + len(running)  # every point is done or running
                     continue
                 cost = space.apply(params, base_cost)
                 trial.set_user_attr("weights", cost.weights.model_dump(mode="json"))
@@ -511,7 +512,8 @@ def run_search(
     return summary
 
 
-def _enqueue_missing_grid(study: Any, space: SearchSpace, done: set, running: dict, names: list[str]) -> None:
+def _enqueue_missing_grid(study: Any, space: SearchSpace, done: set, running: dict, names: list[str]) -> bool:
+    """Queue one grid point that is neither finished, running nor queued; False if there is none."""
     import itertools
 
     from optuna.trial import TrialState
@@ -523,7 +525,8 @@ def _enqueue_missing_grid(study: Any, space: SearchSpace, done: set, running: di
     for combo in itertools.product(*(grid[n] for n in names)):
         if tuple(float(v) for v in combo) not in taken:
             study.enqueue_trial(dict(zip(names, combo, strict=True)))
-            return
+            return True
+    return False
 
 
 def _summary(

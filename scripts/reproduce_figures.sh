@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# The commands behind the README's measured figures. Run from the repository root after
+# `pip install ".[test]"`. Outputs go to runs/final/ (git-ignored). Wall times depend on the machine;
+# the README says which one produced each number.
+set -euo pipefail
+out=runs/final
+mkdir -p "$out"
+cat /proc/loadavg > "$out/loadavg_before.txt" 2>/dev/null || true
+
+# Core (issue 2): planner overhead, the -y rolling run, six axes at 60 s
+dexmpc bench planner --json "$out/bench.json"
+dexmpc run rolling --axis -y --duration 120 --seed 0 --json "$out/rolling_-y_120s.json"
+dexmpc eval --tasks rolling --duration 60 --seed 0 --workers 2 --out "$out/eval_rolling_60s"
+
+# All tasks, the paper's protocol (issue 3): 600 s each, 100 throws
+dexmpc eval --duration 600 --seed 0 --workers 2 --out "$out/eval_600s"
+
+# Weight search (issue 4): the 121-point grid for rolling -y at 60 s per point, then TPE with 30
+dexmpc search rolling --axis -y --strategy grid --duration 60 --workers 2 --out "$out/grid_rolling"
+dexmpc search rolling --axis -y --strategy tpe --budget 30 --duration 60 --workers 2 --out "$out/tpe_rolling"
+
+# Evolutionary adaptation without a VLM (issue 5)
+dexmpc adapt rolling --provider offline --iterations 4 --run-seconds 30 --out "$out/adapt_offline"
+
+cat /proc/loadavg > "$out/loadavg_after.txt" 2>/dev/null || true
