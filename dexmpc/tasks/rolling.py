@@ -33,6 +33,13 @@ PAPER_WEIGHTS = Weights(
 )
 
 
+# Our defaults: the paper's weights with In Hand raised to (2e4, 2e4, 1e3). With the paper's
+# In Hand 1000 the 60-degree orientation target outweighs a 3 cm offset and the ball is rolled off
+# the palm (60 s, seed 0: 13-52 drops/min on five of six axes); the stronger pull keeps it in
+# (30 s, seed 0: 0-2 drops/min on +x, +y, -y, +z) at the price of speed.
+TUNED_WEIGHTS = PAPER_WEIGHTS.model_copy(update={"in_hand": (20000.0, 20000.0, 1000.0)})
+
+
 def parse_axis(text: str) -> str:
     key = text.strip().lower()
     if key in ("x", "y", "z"):
@@ -45,7 +52,7 @@ def parse_axis(text: str) -> str:
 class RollingTask(Task):
     name = "rolling"
     planner_defaults = PlannerConfig(order=0, num_knots=5, num_samples=10, horizon=25, sigma=0.1)
-    default_cost = CostConfig(weights=PAPER_WEIGHTS, norms={"in_hand": NormChoice(name="quadratic")})
+    default_cost = CostConfig(weights=TUNED_WEIGHTS, norms={"in_hand": NormChoice(name="quadratic")})
 
     def __init__(self, scene: Scene, cost: CostConfig | None = None, axis: str = "-y") -> None:
         super().__init__(scene, cost)
