@@ -315,6 +315,6 @@ def test_search_through_a_local_ray_runtime(tmp_path):
         assert summary["executor"] == "Ray cluster (2 CPUs, 2 evaluations at a time)"
         rows = list(csv.DictReader((tmp_path / "out" / "ranked.csv").open()))
         assert len(rows) == 3 and all(r["state"] == "COMPLETE" and r["score"] for r in rows)
-        assert all(float(r["duration_s"]) == 0.2 for r in rows)  # real simulations ran in Ray workers
+        assert all(float(r["duration_s"]) == 0.2 and float(r["cpu_s"]) > 0 for r in rows)  # real simulations
     finally:
         ray.shutdown()

@@ -59,12 +59,12 @@ def describe_exception(exc: BaseException) -> str:
 def run_evaluation(request: dict) -> dict:
     """Run one weight combination: ``request`` = {"task", "axis", "duration", "seeds", "cost",
     "task_options"}; returns {"metrics" (averaged over seeds), "per_seed", "score", "wall_s",
-    "simulated_s"}. Raises on any failure (the executor records the reason)."""
+    "cpu_s", "simulated_s"}. Raises on any failure (the executor records the reason)."""
     from dexmpc.cost.weights import CostConfig
     from dexmpc.runtime.episode import run_task
     from dexmpc.tuning.score import average_metrics, task_score
 
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     cost = CostConfig.model_validate(request["cost"])
     per_seed = []
     for seed in range(int(request.get("seeds", 1))):
@@ -84,6 +84,7 @@ def run_evaluation(request: dict) -> dict:
         "per_seed": per_seed,
         "score": task_score(request["task"], metrics),
         "wall_s": time.perf_counter() - start,
+        "cpu_s": time.process_time() - cpu_start,  # this process's CPU time: independent of the load
         "simulated_s": float(request["duration"]) * len(per_seed),
     }
 

@@ -1,7 +1,7 @@
 """A search's outputs, rebuilt from the study after every session:
 
 - ``ranked.csv``: one row per finished evaluation (best score first, failures last): rank, trial id,
-  state, each varied weight, the metrics, the score, wall seconds and, for failures, the reason.
+  state, each varied weight, the metrics, the score, wall and CPU seconds and, for failures, the reason.
 - ``ranked.md``: the same as a Markdown table, with the search's settings and score formula.
 - ``best_weights.toml``: the best evaluation's full weights, ready for ``dexmpc run TASK --weights``.
 - ``scores.png``: score per evaluation and the best so far; ``heatmap.png`` for a 2-D grid.
@@ -42,9 +42,10 @@ def _rows(study: Any, space: SearchSpace, formula: ScoreFormula) -> tuple[list[d
             row[key] = metrics.get(key)
         row["score"] = t.value if t.state == TrialState.COMPLETE else None
         row["wall_s"] = t.user_attrs.get("wall_s")
+        row["cpu_s"] = t.user_attrs.get("cpu_s")
         row["fail_reason"] = t.user_attrs.get("fail_reason", "") if t.state != TrialState.COMPLETE else ""
         rows.append(row)
-    columns = ["rank", "trial", "state", *space.names, *metric_keys, "score", "wall_s", "fail_reason"]
+    columns = ["rank", "trial", "state", *space.names, *metric_keys, "score", "wall_s", "cpu_s", "fail_reason"]
     return rows, columns
 
 

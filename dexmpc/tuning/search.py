@@ -467,9 +467,11 @@ def run_search(
                     trial.set_user_attr("metrics", result.get("metrics", {}))
                     trial.set_user_attr("metrics_per_seed", result.get("per_seed", []))
                     trial.set_user_attr("simulated_s", result.get("simulated_s"))
+                    trial.set_user_attr("cpu_s", result.get("cpu_s"))
                     study.tell(trial, float(score))
                     record["score"] = float(score)
                     record["simulated_s"] = result.get("simulated_s")
+                    record["cpu_s"] = result.get("cpu_s")
                     if best_score is None or score > best_score:
                         best_score, best_params = float(score), dict(trial.params)
                 else:
@@ -546,7 +548,9 @@ def _summary(
     evals_wall = [r["wall_s"] for r in ran if "score" in r]
     evals_sim = [r.get("simulated_s") or 0.0 for r in ran if "score" in r]
     workers = start.get("capacity") or settings.workers
+    evals_cpu = [r.get("cpu_s") or 0.0 for r in ran if "score" in r]
     wall_per_sim = sum(evals_wall) / sum(evals_sim) if sum(evals_sim) > 0 else None
+    cpu_per_sim = sum(evals_cpu) / sum(evals_sim) if sum(evals_sim) > 0 and all(evals_cpu) else None
     return {
         "study": start["study"],
         "storage": start["storage"],
@@ -569,6 +573,8 @@ def _summary(
         "wall_per_evaluation_s": wall / len(ran) if ran else None,
         # per worker: wall seconds per simulated second of one evaluation (includes scene building)
         "eval_wall_per_simulated_s": wall_per_sim,
+        # CPU seconds per simulated second of one evaluation: what an idle core would take
+        "eval_cpu_per_simulated_s": cpu_per_sim,
         "interrupted": interrupted,
         "best": None
         if best is None
