@@ -60,7 +60,7 @@ def test_run_writes_json(tmp_path, capsys):
     assert result["config"]["mode"] == "lockstep"
     assert result["config"]["seed"] == 3
     assert result["config"]["duration_s"] == 1.0
-    assert result["config"]["cost"]["weights"]["in_hand"] == [1000.0, 1000.0, 1000.0]
+    assert result["config"]["cost"]["weights"]["in_hand"] == list(RollingTask.default_cost.weights.in_hand)
     assert result["config"]["planner"]["num_samples"] == RollingTask.planner_defaults.num_samples
     assert result["timing"]["planner_iterations"] == 30
     assert result["metrics"]["duration_s"] == 1.0

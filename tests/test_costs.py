@@ -22,7 +22,7 @@ from dexmpc.cost.weights import (
 )
 from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.tasks.base import HOLD_POSE
-from dexmpc.tasks.rolling import RollingTask
+from dexmpc.tasks.rolling import PAPER_WEIGHTS, RollingTask
 
 
 @pytest.fixture(scope="module")
@@ -216,7 +216,7 @@ def test_sensor_slices_cover_the_named_blocks(scene):
 
 def test_paper_weights_sum_of_terms(scene):
     targets = Targets(hold_pose=HOLD_POSE.copy())
-    obj = Objective(scene, RollingTask.default_cost, targets)
+    obj = Objective(scene, CostConfig(weights=PAPER_WEIGHTS), targets)
     q = HOLD_POSE.copy()
     q[3] += 0.1
     data = _sensors(
@@ -328,7 +328,7 @@ def test_toml_weights_merge_over_defaults(tmp_path):
     assert cfg.weights.orientation == 5.0
     assert cfg.weights.linear_velocity == (0.0, 0.0, -120.0)
     # untouched keys keep the task defaults
-    assert cfg.weights.in_hand == (1000.0, 1000.0, 1000.0)
+    assert cfg.weights.in_hand == base.weights.in_hand
     assert cfg.weights.hold_ball == 10.0
     assert cfg.weights.faive_actuator == 0.1
     assert cfg.norms["in_hand"] == NormChoice(name="l2", param=0.05)
