@@ -359,3 +359,10 @@ def test_missing_or_malformed_toml_raises(tmp_path):
     broken.write_text("orientation = = 1\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_cost_config(broken)
+
+
+def test_a_weights_file_that_is_not_text_is_a_config_error(tmp_path):
+    path = tmp_path / "weights.toml"
+    path.write_bytes(b"\xff\xfe\x00bad")
+    with pytest.raises(ConfigError, match="is not text"):
+        load_cost_config(path, RollingTask.default_cost)

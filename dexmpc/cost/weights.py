@@ -121,17 +121,24 @@ def cost_config_from_dict(data: dict, base: CostConfig | None = None) -> CostCon
         raise ConfigError(str(exc).splitlines()[0]) from None
 
 
-def load_cost_config(path: str | Path, base: CostConfig | None = None) -> CostConfig:
-    """Read a weights TOML file (see README) over the task's defaults."""
+def read_toml(path: str | Path, what: str) -> dict:
+    """A TOML file's table; ConfigError with a one-line message naming `what` the file is for."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except FileNotFoundError:
-        raise ConfigError(f"weights file not found: {path}") from None
+        raise ConfigError(f"{what} file not found: {path}") from None
     except OSError as exc:
-        raise ConfigError(f"cannot read weights file {path}: {exc.strerror}") from None
+        raise ConfigError(f"cannot read {what} file {path}: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{what} file {path} is not text") from None
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"weights file {path} is not valid TOML: {exc}") from None
+        raise ConfigError(f"{what} file {path} is not valid TOML: {exc}") from None
+
+
+def load_cost_config(path: str | Path, base: CostConfig | None = None) -> CostConfig:
+    """Read a weights TOML file (see README) over the task's defaults."""
+    data = read_toml(path, "weights")
     try:
         return cost_config_from_dict(data, base)
     except ConfigError as exc:

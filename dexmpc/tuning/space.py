@@ -27,12 +27,11 @@ component. The grid size is the product of the axes' value counts.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-from dexmpc.cost.weights import TERM_NAMES, ConfigError, CostConfig, Weights, cost_config_from_dict
+from dexmpc.cost.weights import TERM_NAMES, ConfigError, CostConfig, Weights, cost_config_from_dict, read_toml
 
 VECTOR_TERMS = tuple(n for n, f in Weights.model_fields.items() if isinstance(f.default, tuple))
 COMPONENTS = "xyz"
@@ -218,17 +217,7 @@ def parse_space(
 
 def load_space(path: str | Path, base: CostConfig | None = None, *, task: str | None = None) -> SearchSpace:
     """Read and validate a space file (see the module doc); ConfigError with a one-line message."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"search space file not found: {path}") from None
-    except OSError as exc:
-        raise ConfigError(f"cannot read search space file {path}: {exc.strerror}") from None
-    except UnicodeDecodeError:
-        raise ConfigError(f"search space file {path} is not text") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"search space file {path} is not valid TOML: {exc}") from None
+    data = read_toml(path, "search space")
     return parse_space(data, base, source=str(path), task=task)
 
 
