@@ -347,3 +347,44 @@ def test_run_catching_defaults_to_its_max_duration(tmp_path, capsys, monkeypatch
     printed = capsys.readouterr().out
     for key in ("catch_success_rate", "throws", "ci95_low", "ci95_high"):
         assert key in printed
+
+
+# --- per-axis rolling defaults ----------------------------------------------------------------
+
+
+def test_rolling_tunes_some_axes_and_keeps_the_defaults_elsewhere():
+    from dexmpc.tasks.rolling import AXES, AXIS_TUNING
+
+    assert AXIS_TUNING and set(AXIS_TUNING) < set(AXES)  # some axes tuned, not all
+    for axis in AXES:
+        cost, planner = RollingTask.defaults_for(axis=axis)
+        if axis in AXIS_TUNING:
+            weights, sigma = AXIS_TUNING[axis]
+            assert cost.weights == weights and planner.sigma == sigma
+        else:
+            assert cost == RollingTask.default_cost and planner == RollingTask.planner_defaults
+        # only the weights and sigma are tuned: norms and Table I's O, S, K, T stay
+        assert cost.norms == RollingTask.default_cost.norms
+        assert planner.model_dump(exclude={"sigma"}) == RollingTask.planner_defaults.model_dump(exclude={"sigma"})
+
+
+def test_a_run_uses_its_axis_defaults_and_a_weights_file_merges_over_them(tmp_path):
+    from dexmpc.tasks.rolling import AXIS_TUNING
+
+    axis, (weights, sigma) = next(iter(AXIS_TUNING.items()))
+    result, _ = run_task("rolling", axis=axis, duration=0.1, seed=0, nthread=1)
+    assert result["config"]["planner"]["sigma"] == sigma
+    assert result["config"]["cost"]["weights"]["in_hand"] == list(weights.in_hand)
+    path = tmp_path / "w.toml"
+    path.write_text("orientation = 3.0\n")
+    result, _ = run_task("rolling", axis=axis, duration=0.1, seed=0, nthread=1, weights_path=str(path))
+    assert result["config"]["cost"]["weights"]["orientation"] == 3.0
+    assert result["config"]["cost"]["weights"]["in_hand"] == list(weights.in_hand)  # kept from the axis
+    assert result["config"]["planner"]["sigma"] == sigma
+
+
+def test_bad_axis_fails_before_anything_is_built():
+    from dexmpc.tasks.base import TaskError
+
+    with pytest.raises(TaskError, match="unknown axis"):
+        RollingTask.defaults_for(axis="w")

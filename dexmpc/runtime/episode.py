@@ -179,13 +179,14 @@ def run_task(
     check_output_path(video_path, "video")
     if not isinstance(video_fps, int) or video_fps <= 0 or round(CONTROL_HZ) % video_fps:
         raise ConfigError(f"video fps must divide the {CONTROL_HZ:g} Hz control rate (got {video_fps})")
-    if cost is None:
-        cost = load_cost_config(weights_path, cls.default_cost) if weights_path else cls.default_cost
-
-    scene = build_scene(SceneOptions(hand=model, model_path=model_path, **cls.scene_overrides))  # type: ignore[arg-type]
     options = dict(task_options or {})
     if axis is not None:
         options["axis"] = axis
+    if cost is None:
+        default_cost = cls.defaults_for(**options)[0]
+        cost = load_cost_config(weights_path, default_cost) if weights_path else default_cost
+
+    scene = build_scene(SceneOptions(hand=model, model_path=model_path, **cls.scene_overrides))  # type: ignore[arg-type]
     task = make_task(task_name, scene, cost, **options)
     if duration is None:
         duration = float(getattr(task, "max_duration", DEFAULT_DURATION_S))

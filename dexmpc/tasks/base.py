@@ -53,6 +53,12 @@ class Task(ABC):
         self.targets = Targets(hold_pose=HOLD_POSE.copy(), flat_pose=FLAT_POSE.copy())
         self.objective = Objective(scene, self.cost, self.targets)
 
+    @classmethod
+    def defaults_for(cls, **options: object) -> tuple[CostConfig, PlannerConfig]:
+        """The default cost and planner settings for these task options (a task may tune them per
+        option, e.g. rolling per axis). A weights file is merged over this cost."""
+        return cls.default_cost, cls.planner_defaults
+
     def initial_ctrl(self) -> np.ndarray:
         """Hand in the hold pose; an arm (if any) at its home pose."""
         ctrl = np.concatenate([HOLD_POSE, self.scene.arm_home])

@@ -40,6 +40,48 @@ PAPER_WEIGHTS = Weights(
 TUNED_WEIGHTS = PAPER_WEIGHTS.model_copy(update={"in_hand": (20000.0, 20000.0, 1000.0)})
 
 
+# Per-axis defaults (weights, sigma) where a random search beat TUNED_WEIGHTS; the other axes use
+# TUNED_WEIGHTS with the paper's sigma 0.1. Found by log-uniform random search (40-s episodes, seeds
+# 100+ and 200+, score = min(omega, 1) - 0.5 drops/min), then checked at 60 s on seeds 0 and 1.
+# What made the difference is a far stronger In Hand pull across the palm (y): balls are lost over
+# the pinky edge, which nothing blocks.
+AXIS_TUNING: dict[str, tuple[Weights, float]] = {
+    "+x": (
+        TUNED_WEIGHTS.model_copy(
+            update={
+                "in_hand": (39103.7, 167675.4, 2822.2),
+                "orientation": 66.0,
+                "linear_velocity": (22.4, 22.4, 22.4),
+                "hold_ball": 9.5,
+            }
+        ),
+        0.163,
+    ),
+    "+z": (
+        TUNED_WEIGHTS.model_copy(
+            update={
+                "in_hand": (42084.0, 26430.0, 1967.0),
+                "orientation": 18.9,
+                "linear_velocity": (7.3, 7.3, 7.3),
+                "hold_ball": 11.5,
+            }
+        ),
+        0.182,
+    ),
+    "-z": (
+        TUNED_WEIGHTS.model_copy(
+            update={
+                "in_hand": (11085.0, 169457.0, 4375.0),
+                "orientation": 21.1,
+                "linear_velocity": (30.6, 30.6, 30.6),
+                "hold_ball": 10.7,
+            }
+        ),
+        0.127,
+    ),
+}
+
+
 def parse_axis(text: str) -> str:
     key = text.strip().lower()
     if key in ("x", "y", "z"):
@@ -55,10 +97,20 @@ class RollingTask(Task):
     default_cost = CostConfig(weights=TUNED_WEIGHTS, norms={"in_hand": NormChoice(name="quadratic")})
 
     def __init__(self, scene: Scene, cost: CostConfig | None = None, axis: str = "-y") -> None:
-        super().__init__(scene, cost)
+        default_cost, self.planner_defaults = self.defaults_for(axis=axis)
+        super().__init__(scene, cost or default_cost)
         self.axis_name = parse_axis(axis)
         self.axis = AXES[self.axis_name]
         self._lead = axis_angle_quat(self.axis, LEAD_ANGLE)
+
+    @classmethod
+    def defaults_for(cls, axis: str = "-y", **options: object) -> tuple[CostConfig, PlannerConfig]:
+        tuned = AXIS_TUNING.get(parse_axis(axis))
+        if tuned is None:
+            return cls.default_cost, cls.planner_defaults
+        weights, sigma = tuned
+        cost = cls.default_cost.model_copy(update={"weights": weights})
+        return cost, cls.planner_defaults.model_copy(update={"sigma": sigma})
 
     def update_targets(self, sensordata: np.ndarray, time: float) -> None:
         quat = self.scene.sensor(sensordata, "ball_quat")

@@ -326,7 +326,10 @@ def run_search(
     if settings.seeds < 1 or (settings.workers is not None and settings.workers < 1):
         raise ConfigError("seeds and workers must be >= 1")
     space = settings.space
-    base_cost = task_cls.default_cost
+    options = dict(settings.task_options)
+    if settings.axis is not None:
+        options["axis"] = settings.axis
+    base_cost = task_cls.defaults_for(**options)[0]  # per-option defaults (rolling: per axis)
     if settings.strategy == "grid":
         space.grid()  # every axis needs values
         size = space.grid_size
@@ -343,9 +346,6 @@ def run_search(
     from dexmpc.models.scene import SceneOptions, build_scene
     from dexmpc.tasks.registry import make_task
 
-    options = dict(settings.task_options)
-    if settings.axis is not None:
-        options["axis"] = settings.axis
     task_described = make_task(settings.task, build_scene(SceneOptions()), base_cost, **options).describe()
 
     optuna = _optuna()

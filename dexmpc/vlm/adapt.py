@@ -40,8 +40,9 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from dexmpc.cost.weights import ConfigError
+from dexmpc.cost.weights import ConfigError, CostConfig
 from dexmpc.models.scene import SceneOptions
+from dexmpc.planners.predictive_sampling import PlannerConfig
 from dexmpc.runtime.episode import run_task, to_jsonable
 from dexmpc.tasks.registry import get_task_class
 from dexmpc.vlm.providers import Completion, ImagePart, Provider, Request, redact
@@ -173,6 +174,12 @@ def task_option_default(task: str, option: str) -> Any:
     return None if param is None or param.default is inspect.Parameter.empty else param.default
 
 
+def task_defaults(settings: AdaptSettings) -> tuple[CostConfig, PlannerConfig]:
+    """The task's default cost and planner for the session's options (rolling: per axis)."""
+    axis = settings.axis or task_option_default(settings.task, "axis")
+    return get_task_class(settings.task).defaults_for(**({"axis": axis} if axis else {}))
+
+
 # --- files ---------------------------------------------------------------------------------------
 
 
@@ -240,8 +247,7 @@ class Prompts:
         cls = get_task_class(settings.task)
         self.settings = settings
         self.terms = task_terms(settings.task, cls)
-        self.base_cost = cls.default_cost
-        planner = cls.planner_defaults
+        self.base_cost, planner = task_defaults(settings)
         timestep = SceneOptions().timestep
         s = settings
         self.system = render_prompt(
@@ -562,8 +568,7 @@ class Adaptation:
 
     def _run(self, weights: dict, folder: Path) -> tuple[dict, list[np.ndarray], dict, dict]:
         s = self.settings
-        cls = get_task_class(s.task)
-        cost = merged_cost(weights, cls.default_cost)
+        cost = merged_cost(weights, task_defaults(s)[0])
         keep = math.ceil(s.video_seconds * s.video_fps) + 1
         start = time.perf_counter()
         result, log = run_task(
