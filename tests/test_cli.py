@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from dexmpc.cli.main import _join_axis, build_parser, main
+from dexmpc.cost.weights import ConfigError
 from dexmpc.models.scene import build_scene
 from dexmpc.runtime.closed_loop import ClosedLoop
 from dexmpc.runtime.episode import run_task
@@ -235,3 +236,22 @@ def test_bench_planner_tiny(tmp_path, capsys):
     assert {"platform", "cpu_count", "processor", "mujoco", "nthread"} <= set(result["machine"])
     assert "realtime_factor" in result["lockstep"]
     assert "max K at 30 Hz" in capsys.readouterr().out
+
+
+def test_planner_flags_override_the_task_defaults(tmp_path):
+    out = tmp_path / "out.json"
+    argv = ["run", "rolling", "--axis", "-y", "--duration", "0.2", "--sigma", "0.3", "--samples", "4"]
+    assert main([*argv, "--knots", "3", "--order", "1", "--json", str(out)]) == 0
+    planner = json.loads(out.read_text())["config"]["planner"]
+    assert planner == {
+        **RollingTask.planner_defaults.model_dump(),
+        "sigma": 0.3,
+        "num_samples": 4,
+        "num_knots": 3,
+        "order": 1,
+    }
+
+
+def test_bad_planner_override_is_a_config_error():
+    with pytest.raises(ConfigError, match="bad planner setting num_samples"):
+        run_task("rolling", axis="-y", duration=0.1, seed=0, planner={"num_samples": 0})

@@ -388,3 +388,17 @@ def test_bad_axis_fails_before_anything_is_built():
 
     with pytest.raises(TaskError, match="unknown axis"):
         RollingTask.defaults_for(axis="w")
+
+
+def test_flipping_aims_its_flat_hand_term_at_the_tray_and_the_arm_at_a_flat_hand(scene, arm_scene):
+    from dexmpc.tasks.base import FLAT_POSE
+    from dexmpc.tasks.flipping import TRAY_POSE
+
+    hand, arm = FlippingTask(scene), FlippingArmTask(arm_scene)
+    np.testing.assert_array_equal(hand.targets.flat_pose, TRAY_POSE)
+    np.testing.assert_array_equal(arm.targets.flat_pose, FLAT_POSE)
+    # the tray bends only the finger MCPs, within their range
+    bent = np.flatnonzero(TRAY_POSE)
+    names = [scene.model.actuator(int(i)).name for i in bent]
+    assert names == [f"{f}_mcp" for f in ("index", "middle", "ring", "pinky")]
+    assert np.all(TRAY_POSE[bent] <= scene.ctrl_high[bent])

@@ -131,6 +131,14 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--model-path", metavar="PATH", help="the official P0 MJCF (faive_hand.xml)")
     run.add_argument("--weights", metavar="FILE", help="weights TOML merged over the task's defaults")
     run.add_argument("--nthread", type=integer(1), help="rollout threads (default: CPU count)")
+    plan = run.add_argument_group("planner (default: the task's, Table I unless tuned; see the README)")
+    plan.add_argument("--order", type=integer(0, 3), help="spline order O: 0 zero-order hold .. 3 cubic")
+    plan.add_argument("--knots", type=integer(1, 64), help="spline knots S")
+    plan.add_argument("--samples", type=integer(1, 4096), help="candidates K (the nominal + K-1 samples)")
+    plan.add_argument("--horizon", type=integer(1, 2000), help="rollout steps T")
+    plan.add_argument(
+        "--sigma", type=number(allow_zero=True, what="noise scale"), help="noise, x half the control range"
+    )
     run.set_defaults(func=_cmd_run)
 
     bench = commands.add_parser(
@@ -288,6 +296,21 @@ def _run_task_options(args: argparse.Namespace) -> dict:
     return {o: getattr(args, o) for o in ("throws", "target_height") if getattr(args, o) is not None}
 
 
+# --flag -> PlannerConfig field
+PLANNER_FLAGS = {
+    "order": "order",
+    "knots": "num_knots",
+    "samples": "num_samples",
+    "horizon": "horizon",
+    "sigma": "sigma",
+}
+
+
+def _planner_overrides(args: argparse.Namespace) -> dict:
+    """The planner flags given, as PlannerConfig fields."""
+    return {field: getattr(args, flag) for flag, field in PLANNER_FLAGS.items() if getattr(args, flag) is not None}
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     model = args.model or ("official" if args.model_path else "ours")
     options = _run_task_options(args)
@@ -320,6 +343,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 nthread=args.nthread,
                 on_progress=lambda t, total: progress.update(bar, completed=t, total=total),
                 task_options=options,
+                planner=_planner_overrides(args),
             )
         except EpisodeInterrupted as stop:
             result, interrupted = stop.result, True

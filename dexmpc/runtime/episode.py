@@ -21,10 +21,11 @@ from typing import Any
 
 import mujoco
 import numpy as np
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 
 from dexmpc.cost.weights import ConfigError, CostConfig, load_cost_config
 from dexmpc.models.scene import Scene, SceneOptions, build_scene
+from dexmpc.planners.predictive_sampling import PlannerConfig
 from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop
 from dexmpc.tasks.base import EpisodeLog
 from dexmpc.tasks.registry import get_task_class, make_task
@@ -145,6 +146,7 @@ def run_task(
     task_options: dict | None = None,
     record_from_s: float = 0.0,
     video_fps: int = 30,
+    planner: dict | None = None,
 ) -> tuple[dict, EpisodeLog]:
     """Run `task_name` for `duration` simulated seconds; return ``(result, log)``.
 
@@ -163,6 +165,7 @@ def run_task(
     record_from_s: render (video and kept frames) only from this simulated time on; the seconds
       spent rendering are ``result["timing"]["render_s"]``.
     video_fps: frames per second rendered (video and kept frames); a divisor of the 30 Hz control rate.
+    planner: PlannerConfig fields that override the task's planner defaults (e.g. {"sigma": 0.2}).
 
     ``result`` = {"task", "metrics", "config": {"task", "task_options", "planner", "cost", "scene",
     "seed", "duration_s", "mode"}, "timing": {"wall_time_s", "realtime_factor", "median_plan_ms",
@@ -191,6 +194,13 @@ def run_task(
     if duration is None:
         duration = float(getattr(task, "max_duration", DEFAULT_DURATION_S))
     planner_config = task.planner_defaults
+    if planner:
+        try:
+            planner_config = PlannerConfig(**{**planner_config.model_dump(), **planner})
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            where = ".".join(str(p) for p in first["loc"]) or "planner"
+            raise ConfigError(f"bad planner setting {where}: {first['msg']}") from None
     config = {
         "task": task_name,
         "task_options": task.describe(),

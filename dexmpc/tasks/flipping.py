@@ -13,7 +13,7 @@ import numpy as np
 from dexmpc.cost.weights import CostConfig, Weights
 from dexmpc.models.scene import Scene
 from dexmpc.planners.predictive_sampling import PlannerConfig
-from dexmpc.tasks.base import EpisodeLog, Task
+from dexmpc.tasks.base import FLAT_POSE, EpisodeLog, Task
 from dexmpc.tasks.flip_metrics import flip_metrics
 
 # The paper's exhaustive-search flipping weights (Section IV-A).
@@ -39,17 +39,32 @@ PAPER_ARM_FLIP_WEIGHTS = Weights(
 )
 
 
+# Our flipping defaults (the hand alone), measured against the paper's (600 s, seed 0: 3.9 cm,
+# 1.8 flips/min, 50.6 drops/min): In Hand y raised 500 -> 5000 (most drops go over the side
+# edges), sigma 0.6 instead of Table I's 0.2 (with 0.2 the knots creep and a full finger flick is
+# never sampled) and the Flat Hand target a shallow tray (TRAY_POSE). 600 s, seed 0: 9.7 cm,
+# 2.3 flips/min, 15.3 drops/min. The paper's set: examples/weights/flipping_paper.toml, --sigma 0.2.
+TUNED_FLIP_WEIGHTS = PAPER_FLIP_WEIGHTS.model_copy(update={"in_hand": (500.0, 5000.0, 0.0)})
+
+# Flat Hand's target for flipping: finger MCP hinges at 0.2 rad, all else straight. Fully flat
+# fingers on the fingertips-down mount let the ball roll off the tips, and a flick from them throws
+# it forward off the hand; from this tray a full MCP flick sends it up ~14 cm and back onto the palm.
+TRAY_POSE = np.array([0.0, 0.0, 0.0, 0.2, 0.0, 0.2, 0.0, 0.2, 0.0, 0.2, 0.0])
+
+
 class FlippingTask(Task):
     name = "flipping"
-    planner_defaults = PlannerConfig(order=0, num_knots=5, num_samples=10, horizon=25, sigma=0.2)
-    default_cost = CostConfig(weights=PAPER_FLIP_WEIGHTS)
+    planner_defaults = PlannerConfig(order=0, num_knots=5, num_samples=10, horizon=25, sigma=0.6)
+    default_cost = CostConfig(weights=TUNED_FLIP_WEIGHTS)
     default_target_height = 0.15
     drop_distance = None  # in flight the ball is far from the palm without being lost
+    flat_pose: ClassVar[np.ndarray] = TRAY_POSE
 
     def __init__(self, scene: Scene, cost: CostConfig | None = None, target_height: float | None = None) -> None:
         super().__init__(scene, cost)
         self.target_height = float(self.default_target_height if target_height is None else target_height)
         self.targets.height = self.target_height
+        self.targets.flat_pose = self.flat_pose.copy()
 
     def metrics(self, log: EpisodeLog, duration: float) -> dict[str, float]:
         data = log.array()
@@ -68,3 +83,5 @@ class FlippingArmTask(FlippingTask):
     default_cost = CostConfig(weights=PAPER_ARM_FLIP_WEIGHTS)
     default_target_height = 0.10
     scene_overrides: ClassVar[dict] = {"arm": True}
+    # on the arm the tray and a stronger side pull did not help (30 s: more drops): the paper's flat hand
+    flat_pose: ClassVar[np.ndarray] = FLAT_POSE
