@@ -12,6 +12,11 @@ dexmpc bench planner --json "$out/bench.json"
 dexmpc run rolling --axis -y --duration 120 --seed 0 --json "$out/rolling_-y_120s.json"
 dexmpc eval --tasks rolling --duration 60 --seed 0 --workers 2 --out "$out/eval_rolling_60s"
 
+# Lock-step real-time factor of each task's default config (10 s, 2 rollout threads)
+for task in rolling flipping flipping_arm catching; do
+  dexmpc run "$task" --duration 10 --seed 0 --nthread 2 --json "$out/rtf_$task.json"
+done
+
 # All tasks, the paper's protocol (issue 3): 600 s each, 100 throws
 dexmpc eval --duration 600 --seed 0 --workers 2 --out "$out/eval_600s"
 

@@ -40,45 +40,22 @@ PAPER_WEIGHTS = Weights(
 TUNED_WEIGHTS = PAPER_WEIGHTS.model_copy(update={"in_hand": (20000.0, 20000.0, 1000.0)})
 
 
+def _tuned(in_hand: tuple[float, float, float], orientation: float, lin_vel: float, hold: float) -> Weights:
+    """TUNED_WEIGHTS with the four terms the per-axis searches varied."""
+    return TUNED_WEIGHTS.model_copy(
+        update={"in_hand": in_hand, "orientation": orientation, "linear_velocity": (lin_vel,) * 3, "hold_ball": hold}
+    )
+
+
 # Per-axis defaults (weights, sigma) where a random search beat TUNED_WEIGHTS; the other axes use
-# TUNED_WEIGHTS with the paper's sigma 0.1. Found by log-uniform random search (40-s episodes, seeds
-# 100+ and 200+, score = min(omega, 1) - 0.5 drops/min), then checked at 60 s on seeds 0 and 1.
+# TUNED_WEIGHTS with the paper's sigma 0.1. Found by log-uniform random search (40-60 s episodes,
+# seeds 100-411, score = min(omega, 1) - 0.5 drops/min), then checked at 60 s on seeds 0 and 1.
 # What made the difference is a far stronger In Hand pull across the palm (y): balls are lost over
 # the pinky edge, which nothing blocks.
 AXIS_TUNING: dict[str, tuple[Weights, float]] = {
-    "+x": (
-        TUNED_WEIGHTS.model_copy(
-            update={
-                "in_hand": (39103.7, 167675.4, 2822.2),
-                "orientation": 66.0,
-                "linear_velocity": (22.4, 22.4, 22.4),
-                "hold_ball": 9.5,
-            }
-        ),
-        0.163,
-    ),
-    "+z": (
-        TUNED_WEIGHTS.model_copy(
-            update={
-                "in_hand": (42084.0, 26430.0, 1967.0),
-                "orientation": 18.9,
-                "linear_velocity": (7.3, 7.3, 7.3),
-                "hold_ball": 11.5,
-            }
-        ),
-        0.182,
-    ),
-    "-z": (
-        TUNED_WEIGHTS.model_copy(
-            update={
-                "in_hand": (11085.0, 169457.0, 4375.0),
-                "orientation": 21.1,
-                "linear_velocity": (30.6, 30.6, 30.6),
-                "hold_ball": 10.7,
-            }
-        ),
-        0.127,
-    ),
+    "+x": (_tuned((39103.7, 167675.4, 2822.2), 66.0, 22.4, 9.5), 0.163),
+    "+z": (_tuned((42084.0, 26430.0, 1967.0), 18.9, 7.3, 11.5), 0.182),
+    "-z": (_tuned((11085.0, 169457.0, 4375.0), 21.1, 30.6, 10.7), 0.127),
 }
 
 
