@@ -53,7 +53,7 @@ def _tuned(in_hand: tuple[float, float, float], orientation: float, lin_vel: flo
 # What made the difference is a far stronger In Hand pull across the palm (y): balls are lost over
 # the pinky edge, which nothing blocks.
 AXIS_TUNING: dict[str, tuple[Weights, float]] = {
-    "+x": (_tuned((39103.7, 167675.4, 2822.2), 66.0, 22.4, 9.5), 0.163),
+    "+x": (_tuned((30175.3, 319824.5, 2897.2), 93.0, 16.1, 14.9), 0.2),
     "+z": (_tuned((42084.0, 26430.0, 1967.0), 18.9, 7.3, 11.5), 0.182),
     "-z": (_tuned((11085.0, 169457.0, 4375.0), 21.1, 30.6, 10.7), 0.127),
 }
