@@ -54,6 +54,7 @@ def _tuned(in_hand: tuple[float, float, float], orientation: float, lin_vel: flo
 # the pinky edge, which nothing blocks.
 AXIS_TUNING: dict[str, tuple[Weights, float]] = {
     "+x": (_tuned((30175.3, 319824.5, 2897.2), 93.0, 16.1, 14.9), 0.2),
+    "-x": (_tuned((26456.7, 672199.8, 1728.9), 241.2, 14.8, 11.4), 0.185),
     "+z": (_tuned((42084.0, 26430.0, 1967.0), 18.9, 7.3, 11.5), 0.182),
     "-z": (_tuned((11085.0, 169457.0, 4375.0), 21.1, 30.6, 10.7), 0.127),
 }
