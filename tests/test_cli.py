@@ -61,7 +61,9 @@ def test_run_writes_json(tmp_path, capsys):
     assert result["config"]["mode"] == "lockstep"
     assert result["config"]["seed"] == 3
     assert result["config"]["duration_s"] == 1.0
-    assert result["config"]["cost"]["weights"]["in_hand"] == list(RollingTask.default_cost.weights.in_hand)
+    assert result["config"]["cost"]["weights"]["in_hand"] == list(
+        RollingTask.defaults_for(axis="-y")[0].weights.in_hand
+    )
     assert result["config"]["planner"]["num_samples"] == RollingTask.planner_defaults.num_samples
     assert result["timing"]["planner_iterations"] == 30
     assert result["metrics"]["duration_s"] == 1.0
@@ -82,7 +84,7 @@ def test_weights_file_applies(tmp_path):
     assert main(["run", "rolling", "--duration", "0.2", "--weights", str(weights), "--json", str(out)]) == 0
     cost = json.loads(out.read_text())["config"]["cost"]["weights"]
     assert cost["orientation"] == 5.0 and cost["in_hand"] == [1.0, 2.0, 3.0]
-    assert cost["hold_ball"] == 10.0  # the task's default, untouched
+    assert cost["hold_ball"] == RollingTask.defaults_for(axis="-y")[0].weights.hold_ball  # untouched default
 
 
 def test_video_and_viewer_without_display(tmp_path, monkeypatch, capsys):

@@ -187,7 +187,8 @@ def test_grid_finds_the_best_and_writes_outputs(tmp_path):
     )
     cost = load_cost_config(out / "best_weights.toml", RollingTask.default_cost)
     assert cost.weights.orientation == 20.0 and cost.weights.hold_ball == 10.0
-    assert cost.weights.in_hand == RollingTask.default_cost.weights.in_hand
+    # terms outside the space keep the searched axis's defaults (rolling's default axis, -y)
+    assert cost.weights.in_hand == RollingTask.defaults_for()[0].weights.in_hand
     assert main(["run", "rolling", "--weights", str(out / "best_weights.toml"), "--duration", "0.2"]) == 0
     for name in ("ranked.md", "heatmap.png", "scores.png", "search.json"):
         assert (out / name).stat().st_size > 0
