@@ -40,11 +40,12 @@ PAPER_ARM_FLIP_WEIGHTS = Weights(
 
 
 # Our flipping defaults (the hand alone), measured against the paper's (600 s, seed 0: 3.9 cm,
-# 1.8 flips/min, 50.6 drops/min): In Hand y raised 500 -> 5000 (most drops go over the side
+# 1.8 flips/min, 50.6 drops/min): In Hand y raised 500 -> 50000 (most drops go over the side
 # edges), sigma 0.6 instead of Table I's 0.2 (with 0.2 the knots creep and a full finger flick is
-# never sampled) and the Flat Hand target a shallow tray (TRAY_POSE). 600 s, seed 0: 9.7 cm,
-# 2.3 flips/min, 15.3 drops/min. The paper's set: examples/weights/flipping_paper.toml, --sigma 0.2.
-TUNED_FLIP_WEIGHTS = PAPER_FLIP_WEIGHTS.model_copy(update={"in_hand": (500.0, 5000.0, 0.0)})
+# never sampled) and the Flat Hand target a shallow tray (TRAY_POSE). 600 s, seed 0: 12.5 cm,
+# 1.6 flips/min, 3.8 drops/min (In Hand y 5000: 9.7 cm, 2.3, 15.3; y chosen on seed 1 among 5e3,
+# 5e4, 2e5). The paper's set: examples/weights/flipping_paper.toml with --sigma 0.2.
+TUNED_FLIP_WEIGHTS = PAPER_FLIP_WEIGHTS.model_copy(update={"in_hand": (500.0, 50000.0, 0.0)})
 
 # Flat Hand's target for flipping: finger MCP hinges at 0.2 rad, all else straight. Fully flat
 # fingers on the fingertips-down mount let the ball roll off the tips, and a flick from them throws
