@@ -90,7 +90,8 @@ class CostConfig(BaseModel):
             raise ValueError(f"norms for unknown terms: {', '.join(sorted(unknown))}")
 
 
-def _one_line(exc: ValidationError) -> str:
+def validation_message(exc: ValidationError) -> str:
+    """A pydantic error as one line: "where: what; where: what"."""
     parts = []
     for err in exc.errors():
         where = ".".join(str(x) for x in err["loc"]) or "file"
@@ -116,7 +117,7 @@ def cost_config_from_dict(data: dict, base: CostConfig | None = None) -> CostCon
         merged_norms = {**{k: v.model_dump() for k, v in base.norms.items()}, **norms}
         return CostConfig.model_validate({"weights": merged_weights, "norms": merged_norms})
     except ValidationError as exc:
-        raise ConfigError(_one_line(exc)) from None
+        raise ConfigError(validation_message(exc)) from None
     except (TypeError, ValueError) as exc:
         raise ConfigError(str(exc).splitlines()[0]) from None
 

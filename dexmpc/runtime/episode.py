@@ -23,7 +23,7 @@ import mujoco
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
-from dexmpc.cost.weights import ConfigError, CostConfig, load_cost_config
+from dexmpc.cost.weights import ConfigError, CostConfig, load_cost_config, validation_message
 from dexmpc.models.scene import Scene, SceneOptions, build_scene
 from dexmpc.planners.predictive_sampling import PlannerConfig
 from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop
@@ -198,9 +198,7 @@ def run_task(
         try:
             planner_config = PlannerConfig(**{**planner_config.model_dump(), **planner})
         except ValidationError as exc:
-            first = exc.errors()[0]
-            where = ".".join(str(p) for p in first["loc"]) or "planner"
-            raise ConfigError(f"bad planner setting {where}: {first['msg']}") from None
+            raise ConfigError(f"bad planner setting {validation_message(exc)}") from None
     config = {
         "task": task_name,
         "task_options": task.describe(),

@@ -174,10 +174,15 @@ def task_option_default(task: str, option: str) -> Any:
     return None if param is None or param.default is inspect.Parameter.empty else param.default
 
 
+def session_options(settings: AdaptSettings) -> dict[str, Any]:
+    """The session's task options, the axis (the task's default if not set) included."""
+    axis = settings.axis or task_option_default(settings.task, "axis")
+    return ({"axis": axis} if axis else {}) | dict(settings.task_options)
+
+
 def task_defaults(settings: AdaptSettings) -> tuple[CostConfig, PlannerConfig]:
     """The task's default cost and planner for the session's options (rolling: per axis)."""
-    axis = settings.axis or task_option_default(settings.task, "axis")
-    return get_task_class(settings.task).defaults_for(**({"axis": axis} if axis else {}))
+    return get_task_class(settings.task).defaults_for(**session_options(settings))
 
 
 # --- files ---------------------------------------------------------------------------------------
@@ -265,9 +270,8 @@ class Prompts:
             horizon=planner.horizon,
             terms=weights_template(self.terms, self.base_cost),
         )
-        axis = s.axis or task_option_default(s.task, "axis")
-        options = {"axis": axis} if axis else {}
-        options |= s.task_options
+        options = session_options(s)
+        axis = options.get("axis")
         notes_file = f"tasks/{s.task}.md"
         if not (PROMPTS / notes_file).is_file():
             notes_file = "tasks/flipping.md" if s.task.startswith("flipping") else "tasks/generic.md"
@@ -568,7 +572,7 @@ class Adaptation:
 
     def _run(self, weights: dict, folder: Path) -> tuple[dict, list[np.ndarray], dict, dict]:
         s = self.settings
-        cost = merged_cost(weights, task_defaults(s)[0])
+        cost = merged_cost(weights, self.prompts.base_cost)
         keep = math.ceil(s.video_seconds * s.video_fps) + 1
         start = time.perf_counter()
         result, log = run_task(
