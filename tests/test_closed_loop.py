@@ -48,6 +48,34 @@ def test_metrics_of_a_three_second_run(seed0):
     assert set(seed0.log.term_costs[0]) >= {"in_hand", "orientation", "hold_ball"}
 
 
+def test_more_iterations_per_step_refine_the_plan(scene):
+    """Within a control step each iteration starts from the plan the previous one chose (same
+    state, same time: its nominal candidate costs exactly the previous best), and the extra
+    iterations change what the hand does."""
+    task = RollingTask(scene)
+    costs = []
+    loop = ClosedLoop(task, task.planner_defaults.model_copy(update={"iterations": 3}), seed=0, nthread=1)
+    iterate = loop.planner.iterate
+
+    def recording_iterate(*args, **kwargs):
+        result = iterate(*args, **kwargs)
+        costs.append(result.costs)
+        return result
+
+    loop.planner.iterate = recording_iterate
+    try:
+        result = loop.run_lockstep(0.5)
+    finally:
+        loop.close()
+    assert result.planner_iterations == 3 * 15 == len(costs)
+    for step in range(15):
+        first, second, third = costs[3 * step : 3 * step + 3]
+        assert second[0] == pytest.approx(first.min(), rel=1e-9)
+        assert third[0] == pytest.approx(second.min(), rel=1e-9)
+    single = _run(scene, seed=0, duration=0.5, nthread=1)
+    assert not np.allclose(result.log.array(), single.log.array())
+
+
 def test_ball_stays_in_the_hand_for_three_seconds(seed0):
     assert seed0.log.drop_times == []
     assert seed0.metrics["drops_per_minute"] == 0.0

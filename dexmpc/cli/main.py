@@ -139,6 +139,9 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument(
         "--sigma", type=number(allow_zero=True, what="noise scale"), help="noise, x half the control range"
     )
+    plan.add_argument(
+        "--iterations", type=integer(1, 64), help="lock-step planner iterations per 1/30 s control period"
+    )
     run.set_defaults(func=_cmd_run)
 
     bench = commands.add_parser(
@@ -303,6 +306,7 @@ PLANNER_FLAGS = {
     "samples": "num_samples",
     "horizon": "horizon",
     "sigma": "sigma",
+    "iterations": "iterations",
 }
 
 

@@ -25,7 +25,8 @@ DIVERGED_STATE = 1e4  # |state| beyond this counts as a blown-up simulation
 
 
 class PlannerConfig(BaseModel):
-    """Table I parameters: spline order O, knots S, candidates K, horizon T (steps), noise sigma."""
+    """Table I parameters: spline order O, knots S, candidates K, horizon T (steps), noise sigma;
+    plus how many planner iterations lock-step runs per control period (see `iterations`)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -34,6 +35,10 @@ class PlannerConfig(BaseModel):
     num_samples: int = Field(10, ge=1, le=4096)
     horizon: int = Field(25, ge=1, le=2000)
     sigma: float = Field(0.1, ge=0.0, le=10.0)
+    # Lock-step planner iterations per 1/30 s control period. MuJoCo MPC (and our real-time mode)
+    # iterates as fast as it can, several times per control period (real-time mode here: ~5 for
+    # K=10, T=25 on 2 cores), so 1 understates what a real-time planner does; Table I says nothing.
+    iterations: int = Field(1, ge=1, le=64)
 
 
 @dataclass

@@ -88,14 +88,17 @@ class ClosedLoop:
         self.log.term_costs.append(breakdown or {})
 
     def _plan(self) -> dict[str, float]:
+        """The lock-step planning of one control period: `iterations` planner iterations from the
+        plant's current state (each refines the nominal the previous one left)."""
         self.task.update_targets(self.plant.sensordata, self.plant.time)
         state = get_state(self.plant_model, self.plant)
-        result = self.planner.iterate(state, self.plant.time, self.task.objective)
+        for _ in range(self.planner.config.iterations):
+            result = self.planner.iterate(state, self.plant.time, self.task.objective)
         terms = self.task.objective.term_costs(result.best_sensordata)
         return {name: float(v.sum()) for name, v in terms.items()}
 
     def run_lockstep(self, duration: float, on_step: StepCallback | None = None) -> EpisodeResult:
-        """One planner iteration per 1/30 s of simulated time."""
+        """`iterations` planner iterations (PlannerConfig) per 1/30 s of simulated time."""
         self.reset()
         period = 1.0 / CONTROL_HZ
         steps = round(duration * CONTROL_HZ)
@@ -118,7 +121,7 @@ class ClosedLoop:
                 break
         wall = wallclock.perf_counter() - start
         metrics = self.task.metrics(self.log, duration)
-        return EpisodeResult(metrics, self.log, wall, steps, plan_times)
+        return EpisodeResult(metrics, self.log, wall, len(self.log.times) * self.planner.config.iterations, plan_times)
 
     def run_realtime(self, duration: float, on_step: StepCallback | None = None) -> EpisodeResult:
         """The planner iterates continuously in a thread; the plant follows the wall clock."""

@@ -270,8 +270,9 @@ def run_task(
     if episode is None:
         elapsed = float(loop.plant.time)
         metrics = task.metrics(loop.log, elapsed) if loop.log.times else {}
-        # lock-step plans once per logged control step; a real-time run's count died with the loop
-        timing = _timing(elapsed, wall, [], None if realtime else len(loop.log.times))
+        # lock-step plans `iterations` times per logged control step; a real-time run's count died
+        lockstep_iterations = len(loop.log.times) * loop.planner.config.iterations
+        timing = _timing(elapsed, wall, [], None if realtime else lockstep_iterations)
         result = _result(task_name, metrics, config, timing, video, elapsed, interrupted=True)
         loop.log.frames = frames
         raise EpisodeInterrupted(to_jsonable(result), loop.log)
@@ -279,7 +280,6 @@ def run_task(
     iterations = episode.planner_iterations
     if len(episode.log.times) < round(duration * CONTROL_HZ):  # the task ended the episode early
         simulated = float(loop.plant.time)
-        iterations = iterations if realtime else len(episode.log.times)
     timing = _timing(simulated, episode.wall_time_s, episode.plan_times_s, iterations)
     timing["render_s"] = render_s[0]
     result = _result(task_name, episode.metrics, config, timing, video, simulated, interrupted=False)
