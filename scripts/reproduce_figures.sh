@@ -12,10 +12,14 @@ dexmpc bench planner --json "$out/bench.json"
 dexmpc run rolling --axis -y --duration 120 --seed 0 --json "$out/rolling_-y_120s.json"
 dexmpc eval --tasks rolling --duration 60 --seed 0 --workers 2 --out "$out/eval_rolling_60s"
 
-# Lock-step real-time factor of each task's default config (10 s, 2 rollout threads)
-for task in rolling flipping flipping_arm catching; do
+# Lock-step real-time factor (10 s, 2 rollout threads): each task's Table I config, then the
+# defaults where they differ in cost (rolling's 2 planner iterations per control step)
+dexmpc run rolling --duration 10 --seed 0 --nthread 2 --sigma 0.1 --iterations 1 --json "$out/rtf_rolling_table1.json"
+dexmpc run flipping --duration 10 --seed 0 --nthread 2 --sigma 0.2 --json "$out/rtf_flipping_table1.json"
+for task in flipping_arm catching; do
   dexmpc run "$task" --duration 10 --seed 0 --nthread 2 --json "$out/rtf_$task.json"
 done
+dexmpc run rolling --duration 10 --seed 0 --nthread 2 --json "$out/rtf_rolling_defaults.json"
 
 # All tasks, the paper's protocol (issue 3): 600 s each, 100 throws
 dexmpc eval --duration 600 --seed 0 --workers 2 --out "$out/eval_600s"

@@ -65,7 +65,9 @@ def test_run_writes_json(tmp_path, capsys):
         RollingTask.defaults_for(axis="-y")[0].weights.in_hand
     )
     assert result["config"]["planner"]["num_samples"] == RollingTask.planner_defaults.num_samples
-    assert result["timing"]["planner_iterations"] == 30
+    # 30 control steps, each with -y's default 2 planner iterations
+    assert result["config"]["planner"]["iterations"] == RollingTask.defaults_for(axis="-y")[1].iterations == 2
+    assert result["timing"]["planner_iterations"] == 30 * 2
     assert result["metrics"]["duration_s"] == 1.0
     assert "rotational_velocity_rad_s" in capsys.readouterr().out
 
@@ -224,7 +226,7 @@ def test_official_model_runs(official_model_path, tmp_path):
     assert main([*argv, "--duration", "0.5", "--json", str(out)]) == 0
     result = json.loads(out.read_text())
     assert result["config"]["scene"]["hand"] == "official"
-    assert result["timing"]["planner_iterations"] == 15
+    assert result["timing"]["planner_iterations"] == 15 * result["config"]["planner"]["iterations"]
 
 
 def test_bench_planner_tiny(tmp_path, capsys):
@@ -247,7 +249,7 @@ def test_planner_flags_override_the_task_defaults(tmp_path):
     assert main([*argv, "--knots", "3", "--order", "1", "--json", str(out)]) == 0
     planner = json.loads(out.read_text())["config"]["planner"]
     assert planner == {
-        **RollingTask.planner_defaults.model_dump(),
+        **RollingTask.defaults_for(axis="-y")[1].model_dump(),
         "sigma": 0.3,
         "num_samples": 4,
         "num_knots": 3,

@@ -17,9 +17,9 @@ def scene():
     return build_scene(SceneOptions())
 
 
-def _run(scene, seed: int = 0, duration: float = 3.0, nthread: int | None = None):
+def _run(scene, seed: int = 0, duration: float = 3.0, nthread: int | None = None, **planner):
     task = RollingTask(scene)
-    loop = ClosedLoop(task, task.planner_defaults, seed=seed, nthread=nthread)
+    loop = ClosedLoop(task, task.planner_defaults.model_copy(update=planner), seed=seed, nthread=nthread)
     try:
         return loop.run_lockstep(duration)
     finally:
@@ -39,8 +39,8 @@ def test_metrics_of_a_three_second_run(seed0):
     # drops per minute = drops / (3 s / 60 s) = 20 * drops
     assert m["drops_per_minute"] == pytest.approx(20.0 * m["drops"])
     assert m["drops"] == len(seed0.log.drop_times)
-    # 30 Hz for 3 s: 90 planner iterations, one log row each
-    assert seed0.planner_iterations == 90
+    # 30 Hz for 3 s: 90 control steps, one log row each, of -y's default 2 planner iterations
+    assert seed0.planner_iterations == 90 * 2
     assert len(seed0.log.times) == 90
     # the plant steps 0.01 s until it reaches k/30 s, so control steps land on the 0.01 grid at
     # ceil(k/30 / 0.01) * 0.01: 0, 0.04 (>= 0.0333), 0.07 (>= 0.0667), 0.10
@@ -72,7 +72,7 @@ def test_more_iterations_per_step_refine_the_plan(scene):
         first, second, third = costs[3 * step : 3 * step + 3]
         assert second[0] == pytest.approx(first.min(), rel=1e-9)
         assert third[0] == pytest.approx(second.min(), rel=1e-9)
-    single = _run(scene, seed=0, duration=0.5, nthread=1)
+    single = _run(scene, seed=0, duration=0.5, nthread=1, iterations=1)
     assert not np.allclose(result.log.array(), single.log.array())
 
 

@@ -68,7 +68,10 @@ def test_eval_writes_results_markdown_and_plots(tmp_path, capsys):
     for name, entry in results.items():
         assert set(entry) == RUN_KEYS, name  # exactly what `dexmpc run --json` writes
         assert entry["config"]["duration_s"] == pytest.approx(0.3)
-        assert entry["timing"]["planner_iterations"] == 9
+        iterations = entry["config"]["planner"]["iterations"]
+        assert entry["timing"]["planner_iterations"] == 9 * iterations
+    assert results["rolling_-x"]["config"]["planner"]["iterations"] == 4  # rolling's per-axis defaults
+    assert results["flipping"]["config"]["planner"]["iterations"] == 1
     assert results["rolling_-z"]["config"]["task_options"]["axis"] == "-z"
     assert "rotational_velocity_rad_s" in results["rolling_+x"]["metrics"]
     assert {"flip_height_m", "flips_per_minute", "drops_per_minute"} <= set(results["flipping"]["metrics"])
@@ -80,6 +83,7 @@ def test_eval_writes_results_markdown_and_plots(tmp_path, capsys):
     assert "1.01 rad/s, no drops" in md  # per-axis (+z) from the paper's text
     assert "11.4 cm, 100 flips/min, no drops" in md and "67 % (24/36)" in md
     assert "Real-time factor" in md
+    assert "| rolling_-x | ok | 0.3 |" in md and md.split("| rolling_-x | ok |")[1].split("\n")[0].endswith("| 4 |")
 
     for png in ["ball_height_flipping.png", "rotation_rolling.png", *[f"cost_terms_{n}.png" for n in results]]:
         assert (out / png).stat().st_size > 1000, png

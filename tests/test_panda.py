@@ -263,7 +263,7 @@ def test_attach_writes_no_log_and_no_warning(tmp_path, monkeypatch):
 def test_closed_loop_on_the_arm_and_the_panda_term(arm):
     weights = Weights(in_hand=(1000, 1000, 1000), hold_ball=10, faive_actuator=0.1, panda_actuator=20)
     task = RollingTask(arm, CostConfig(weights=weights))
-    loop = ClosedLoop(task, task.planner_defaults, seed=0, nthread=1)
+    loop = ClosedLoop(task, task.planner_defaults.model_copy(update={"iterations": 1}), seed=0, nthread=1)
     try:
         result = loop.run_lockstep(1.0)
     finally:

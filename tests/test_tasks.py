@@ -277,7 +277,8 @@ def test_short_closed_loop(task, options, keys):
     json.dumps(result, allow_nan=False)
     assert keys <= set(result["metrics"])
     assert result["metrics"]["duration_s"] == pytest.approx(0.3)
-    assert result["timing"]["planner_iterations"] == 9 and len(log.times) == 9
+    assert len(log.times) == 9
+    assert result["timing"]["planner_iterations"] == 9 * result["config"]["planner"]["iterations"]
     assert all(np.all(np.isfinite(s)) for s in log.sensordata)
 
 
@@ -352,26 +353,27 @@ def test_run_catching_defaults_to_its_max_duration(tmp_path, capsys, monkeypatch
 # --- per-axis rolling defaults ----------------------------------------------------------------
 
 
-def test_rolling_tunes_some_axes_and_keeps_the_defaults_elsewhere():
+def test_rolling_defaults_per_axis_keep_table_one_where_not_tuned():
     from dexmpc.tasks.rolling import AXES, AXIS_TUNING
 
-    assert AXIS_TUNING and set(AXIS_TUNING) < set(AXES)  # some axes tuned, not all
+    assert set(AXIS_TUNING) == set(AXES)
     for axis in AXES:
         cost, planner = RollingTask.defaults_for(axis=axis)
-        if axis in AXIS_TUNING:
-            weights, sigma = AXIS_TUNING[axis]
-            assert cost.weights == weights and planner.sigma == sigma
-        else:
-            assert cost == RollingTask.default_cost and planner == RollingTask.planner_defaults
-        # only the weights and sigma are tuned: norms and Table I's O, S, K, T stay
+        tuned = AXIS_TUNING[axis]
+        assert cost.weights == tuned.weights
+        assert (planner.sigma, planner.iterations) == (tuned.sigma, tuned.iterations)
+        # only weights, sigma and iterations are tuned: norms and Table I's O, S, K, T stay
         assert cost.norms == RollingTask.default_cost.norms
-        assert planner.model_dump(exclude={"sigma"}) == RollingTask.planner_defaults.model_dump(exclude={"sigma"})
+        tuned_fields = {"sigma", "iterations"}
+        assert planner.model_dump(exclude=tuned_fields) == RollingTask.planner_defaults.model_dump(exclude=tuned_fields)
+    assert RollingTask.planner_defaults.iterations == 1  # the Table I config plans once per step
 
 
 def test_a_run_uses_its_axis_defaults_and_a_weights_file_merges_over_them(tmp_path):
     from dexmpc.tasks.rolling import AXIS_TUNING
 
-    axis, (weights, sigma) = next(iter(AXIS_TUNING.items()))
+    axis, tuned = next(iter(AXIS_TUNING.items()))
+    weights, sigma = tuned.weights, tuned.sigma
     result, _ = run_task("rolling", axis=axis, duration=0.1, seed=0, nthread=1)
     assert result["config"]["planner"]["sigma"] == sigma
     assert result["config"]["cost"]["weights"]["in_hand"] == list(weights.in_hand)

@@ -400,7 +400,8 @@ def results_markdown(outcome: EvalOutcome, settings: Mapping, machine: Mapping, 
         "# dexmpc eval: results beside the paper's Table III",
         "",
         f"Simulated time per episode: {settings['duration_text']}; seed {settings['seed']}; our hand model; "
-        "lock-step planning (one planner iteration per 1/30 s of simulated time); weights: the tasks' "
+        "lock-step planning (each episode's planner iterations per 1/30 s control step are in the "
+        "Episodes table); weights: the tasks' "
         "defaults (as `dexmpc run TASK` without --weights)"
         + "".join(f", {t} from {p}" for t, p in settings["weights"].items())
         + "; each episode's weights are in results.json.",
@@ -441,21 +442,22 @@ def results_markdown(outcome: EvalOutcome, settings: Mapping, machine: Mapping, 
         "",
         "## Episodes",
         "",
-        "| Episode | Status | Simulated s | Wall s | Real-time factor | Median plan ms |",
-        "|---|---|---|---|---|---|",
+        "| Episode | Status | Simulated s | Wall s | Real-time factor | Median plan ms | Iterations per step |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name in names:
         entry = outcome.results.get(name)
         if entry is None:
-            lines.append(f"| {name} | not finished | - | - | - | - |")
+            lines.append(f"| {name} | not finished | - | - | - | - | - |")
         elif "error" in entry:
             error = _one_line(entry["error"])[:200].replace("|", "/")
-            lines.append(f"| {name} | failed: {error} | - | - | - | - |")
+            lines.append(f"| {name} | failed: {error} | - | - | - | - | - |")
         else:
             timing = entry.get("timing") or {}
+            iterations = ((entry.get("config") or {}).get("planner") or {}).get("iterations", "-")
             lines.append(
                 f"| {name} | ok | {_num(entry.get('simulated_s'), 1)} | {_num(timing.get('wall_time_s'), 1)} | "
-                f"{_num(timing.get('realtime_factor'), 3)} | {_num(timing.get('median_plan_ms'), 1)} |"
+                f"{_num(timing.get('realtime_factor'), 3)} | {_num(timing.get('median_plan_ms'), 1)} | {iterations} |"
             )
     lines += [
         "",

@@ -6,6 +6,8 @@ about the axis (as the paper does on hardware), so the planner always chases a r
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from dexmpc.cost.residuals import axis_angle_quat, quat_multiply
@@ -47,17 +49,32 @@ def _tuned(in_hand: tuple[float, float, float], orientation: float, lin_vel: flo
     )
 
 
-# Per-axis defaults (weights, sigma) where a random search beat TUNED_WEIGHTS; the other axes use
-# TUNED_WEIGHTS with the paper's sigma 0.1. Found by log-uniform random search (40-60 s episodes,
-# seeds 100-411, score = min(omega, 1) - 0.5 drops/min), then checked at 60 s on seeds 0 and 1.
-# What made the difference is a far stronger In Hand pull across the palm (y): balls are lost over
-# the pinky edge, which nothing blocks.
-AXIS_TUNING: dict[str, tuple[Weights, float]] = {
-    "+x": (_tuned((30175.3, 319824.5, 2897.2), 93.0, 16.1, 14.9), 0.2),
-    "-x": (_tuned((26456.7, 672199.8, 1728.9), 241.2, 14.8, 11.4), 0.185),
-    "-y": (_tuned((6215.2, 1079889.5, 12366.4), 201.8, 10.7, 20.7), 0.331),
-    "+z": (_tuned((42084.0, 26430.0, 1967.0), 18.9, 7.3, 11.5), 0.182),
-    "-z": (_tuned((11085.0, 169457.0, 4375.0), 21.1, 30.6, 10.7), 0.127),
+@dataclass(frozen=True)
+class AxisTuning:
+    """An axis's default weights and the planner settings that differ from Table I."""
+
+    weights: Weights
+    sigma: float
+    iterations: int  # lock-step planner iterations per control step (PlannerConfig.iterations)
+
+
+# Per-axis defaults. Weights and sigma: log-uniform random search (40-60 s episodes, seeds
+# 100-411, score = min(omega, 1) - 0.5 drops/min, one planner iteration per control step), then
+# checked at 60 s on seeds 0 and 1. What made the difference is a far stronger In Hand pull across
+# the palm (y): balls are lost over the pinky edge, which nothing blocks. Then, on seed 1 only
+# (60, 200 and 300 s): 2 planner iterations per control step instead of 1 (the real-time planner
+# on 2 cores runs ~5 anyway), which sped every axis up (300 s: +x 1.26, -y 1.74, -z 1.18 rad/s,
+# no drops), and with it In Hand y raised to 1e6 about +y (TUNED_WEIGHTS otherwise; 2e4: 2.0
+# drops/min) and to 1e5 about +z (2.6e4: 0.6 drops/min). About -x: 4 iterations and Orientation
+# 120 instead of 241 (240 s, seeds 1 and 2: 1.86 and 1.69 rad/s, no drops; 3 iterations, 241:
+# 0.68 at 300 s on seed 1, stalling after 200 s; 3 iterations, 120: 0.33 at 600 s on seed 0).
+AXIS_TUNING: dict[str, AxisTuning] = {
+    "+x": AxisTuning(_tuned((30175.3, 319824.5, 2897.2), 93.0, 16.1, 14.9), 0.2, 2),
+    "-x": AxisTuning(_tuned((26456.7, 672199.8, 1728.9), 120.0, 14.8, 11.4), 0.185, 4),
+    "+y": AxisTuning(_tuned((20000.0, 1000000.0, 1000.0), 20.0, 10.0, 10.0), 0.1, 2),
+    "-y": AxisTuning(_tuned((6215.2, 1079889.5, 12366.4), 201.8, 10.7, 20.7), 0.331, 2),
+    "+z": AxisTuning(_tuned((42084.0, 100000.0, 1967.0), 18.9, 7.3, 11.5), 0.182, 2),
+    "-z": AxisTuning(_tuned((11085.0, 169457.0, 4375.0), 21.1, 30.6, 10.7), 0.127, 2),
 }
 
 
@@ -84,12 +101,10 @@ class RollingTask(Task):
 
     @classmethod
     def defaults_for(cls, axis: str = "-y", **options: object) -> tuple[CostConfig, PlannerConfig]:
-        tuned = AXIS_TUNING.get(parse_axis(axis))
-        if tuned is None:
-            return cls.default_cost, cls.planner_defaults
-        weights, sigma = tuned
-        cost = cls.default_cost.model_copy(update={"weights": weights})
-        return cost, cls.planner_defaults.model_copy(update={"sigma": sigma})
+        tuned = AXIS_TUNING[parse_axis(axis)]
+        cost = cls.default_cost.model_copy(update={"weights": tuned.weights})
+        planner = cls.planner_defaults.model_copy(update={"sigma": tuned.sigma, "iterations": tuned.iterations})
+        return cost, planner
 
     def update_targets(self, sensordata: np.ndarray, time: float) -> None:
         quat = self.scene.sensor(sensordata, "ball_quat")
