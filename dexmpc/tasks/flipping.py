@@ -80,7 +80,10 @@ class FlippingArmTask(FlippingTask):
     """Flipping with the hand on a Panda arm; the target is the middle of the paper's 8-12 cm band."""
 
     name = "flipping_arm"
-    planner_defaults = PlannerConfig(order=2, num_knots=8, num_samples=10, horizon=25, sigma=0.1)
+    # Table I's O, S, K, T; sigma 0.2 instead of 0.1 and 3 planner iterations per control step
+    # (chosen on seeds 1-2 over 20 s: 3-15 drops/min instead of 57-81). 600 s, seed 0: 3.9 cm,
+    # 5 flips/min, 7.7 drops/min; with Table I's sigma 0.1 and one iteration: 4.8 cm, 0.4, 33.
+    planner_defaults = PlannerConfig(order=2, num_knots=8, num_samples=10, horizon=25, sigma=0.2, iterations=3)
     default_cost = CostConfig(weights=PAPER_ARM_FLIP_WEIGHTS)
     default_target_height = 0.10
     scene_overrides: ClassVar[dict] = {"arm": True}
