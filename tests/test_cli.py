@@ -164,7 +164,7 @@ def test_plain_axis_means_positive():
         ([], "COMMAND"),
         (["bench", "planner", "--ks", "4,x"], "--ks"),
         (["bench", "planner", "--ks", "0"], "--ks"),
-        (["run", "rolling", "--iterations", "0"], "--iterations"),
+        (["run", "rolling", "--plan-iterations", "0"], "--plan-iterations"),
     ],
 )
 def test_user_errors(argv, fragment, capsys):
@@ -259,7 +259,7 @@ def test_planner_flags_override_the_task_defaults(tmp_path):
 
 def test_iterations_flag_plans_several_times_per_control_step(tmp_path):
     out = tmp_path / "out.json"
-    assert main(["run", "rolling", "--duration", "0.2", "--iterations", "3", "--json", str(out)]) == 0
+    assert main(["run", "rolling", "--duration", "0.2", "--plan-iterations", "3", "--json", str(out)]) == 0
     result = json.loads(out.read_text())
     assert result["config"]["planner"]["iterations"] == 3
     assert result["timing"]["planner_iterations"] == 3 * 6  # 6 control steps in 0.2 s

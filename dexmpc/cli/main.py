@@ -140,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--sigma", type=number(allow_zero=True, what="noise scale"), help="noise, x half the control range"
     )
     plan.add_argument(
-        "--iterations", type=integer(1, 64), help="lock-step planner iterations per 1/30 s control period"
+        "--plan-iterations", type=integer(1, 64), help="lock-step planner iterations per 1/30 s control period"
     )
     run.set_defaults(func=_cmd_run)
 
@@ -306,7 +306,7 @@ PLANNER_FLAGS = {
     "samples": "num_samples",
     "horizon": "horizon",
     "sigma": "sigma",
-    "iterations": "iterations",
+    "plan_iterations": "iterations",
 }
 
 
