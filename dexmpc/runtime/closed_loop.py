@@ -87,6 +87,11 @@ class ClosedLoop:
         self.log.sensordata.append(self.plant.sensordata.copy())
         self.log.term_costs.append(breakdown or {})
 
+    @property
+    def lockstep_iterations(self) -> int:
+        """Planner iterations lock-step has run so far: `iterations` per logged control step."""
+        return len(self.log.times) * self.planner.config.iterations
+
     def _plan(self) -> dict[str, float]:
         """The lock-step planning of one control period: `iterations` planner iterations from the
         plant's current state (each refines the nominal the previous one left)."""
@@ -121,7 +126,7 @@ class ClosedLoop:
                 break
         wall = wallclock.perf_counter() - start
         metrics = self.task.metrics(self.log, duration)
-        return EpisodeResult(metrics, self.log, wall, len(self.log.times) * self.planner.config.iterations, plan_times)
+        return EpisodeResult(metrics, self.log, wall, self.lockstep_iterations, plan_times)
 
     def run_realtime(self, duration: float, on_step: StepCallback | None = None) -> EpisodeResult:
         """The planner iterates continuously in a thread; the plant follows the wall clock."""

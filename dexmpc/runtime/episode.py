@@ -270,17 +270,15 @@ def run_task(
     if episode is None:
         elapsed = float(loop.plant.time)
         metrics = task.metrics(loop.log, elapsed) if loop.log.times else {}
-        # lock-step plans `iterations` times per logged control step; a real-time run's count died
-        lockstep_iterations = len(loop.log.times) * loop.planner.config.iterations
-        timing = _timing(elapsed, wall, [], None if realtime else lockstep_iterations)
+        # a real-time run's count died with the loop
+        timing = _timing(elapsed, wall, [], None if realtime else loop.lockstep_iterations)
         result = _result(task_name, metrics, config, timing, video, elapsed, interrupted=True)
         loop.log.frames = frames
         raise EpisodeInterrupted(to_jsonable(result), loop.log)
     simulated = float(duration)
-    iterations = episode.planner_iterations
     if len(episode.log.times) < round(duration * CONTROL_HZ):  # the task ended the episode early
         simulated = float(loop.plant.time)
-    timing = _timing(simulated, episode.wall_time_s, episode.plan_times_s, iterations)
+    timing = _timing(simulated, episode.wall_time_s, episode.plan_times_s, episode.planner_iterations)
     timing["render_s"] = render_s[0]
     result = _result(task_name, episode.metrics, config, timing, video, simulated, interrupted=False)
     episode.log.frames = frames
