@@ -165,6 +165,8 @@ def test_plain_axis_means_positive():
         (["bench", "planner", "--ks", "4,x"], "--ks"),
         (["bench", "planner", "--ks", "0"], "--ks"),
         (["run", "rolling", "--plan-iterations", "0"], "--plan-iterations"),
+        (["run", "flipping", "--noise-correlation", "1"], "--noise-correlation"),
+        (["run", "flipping", "--noise-correlation", "nan"], "--noise-correlation"),
     ],
 )
 def test_user_errors(argv, fragment, capsys):
@@ -263,6 +265,12 @@ def test_iterations_flag_plans_several_times_per_control_step(tmp_path):
     result = json.loads(out.read_text())
     assert result["config"]["planner"]["iterations"] == 3
     assert result["timing"]["planner_iterations"] == 3 * 6  # 6 control steps in 0.2 s
+
+
+def test_noise_correlation_flag_reaches_the_planner(tmp_path):
+    out = tmp_path / "out.json"
+    assert main(["run", "flipping", "--duration", "0.1", "--noise-correlation", "0.5", "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["config"]["planner"]["noise_correlation"] == 0.5
 
 
 def test_bad_planner_override_is_a_config_error():

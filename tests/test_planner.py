@@ -63,6 +63,36 @@ def test_noise_statistics_from_a_mid_range_nominal(scene, backend):
     assert abs(np.corrcoef(a, b)[0, 1]) < 0.05
 
 
+@pytest.mark.parametrize("rho", [0.0, 0.8])
+def test_noise_correlation_shares_noise_across_actuators_and_keeps_each_ones_spread(scene, backend, rho):
+    sigma = 0.1
+    planner = _planner(scene, backend, num_samples=2001, num_knots=5, sigma=sigma, noise_correlation=rho)
+    mid = 0.5 * (scene.ctrl_low + scene.ctrl_high)
+    planner.reset(mid, 0.0)
+    _, cand = planner.sample(0.0)
+    expected_std = sigma * 0.5 * (scene.ctrl_high - scene.ctrl_low)
+    unit = ((cand[1:] - mid) / expected_std).reshape(-1, 11)  # N(0, 1) per actuator
+    np.testing.assert_allclose(unit.std(axis=0), 1.0, rtol=0.04)
+    corr = np.corrcoef(unit.T)
+    off_diagonal = corr[~np.eye(11, dtype=bool)]
+    # 10000 draws: the sample correlation is within ~0.04 of rho for every actuator pair
+    np.testing.assert_allclose(off_diagonal, rho, atol=0.04)
+    # still independent across knots
+    a, b = unit.reshape(2000, 5, 11)[:, 0].ravel(), unit.reshape(2000, 5, 11)[:, 1].ravel()
+    assert abs(np.corrcoef(a, b)[0, 1]) < 0.05
+
+
+def test_zero_noise_correlation_draws_the_same_samples_as_before_it_existed(scene, backend):
+    """rho = 0 must not consume extra random numbers, so older seeded runs reproduce."""
+    planner = _planner(scene, backend, seed=3, num_samples=6, sigma=0.2)
+    planner.reset(HOLD_POSE, 0.0)
+    _, cand = planner.sample(0.0)
+    rng = np.random.default_rng(3)
+    noise = rng.standard_normal((5, 5, 11)) * 0.2 * 0.5 * (scene.ctrl_high - scene.ctrl_low)
+    expected = np.clip(HOLD_POSE + noise, scene.ctrl_low, scene.ctrl_high)
+    np.testing.assert_allclose(cand[1:], expected)
+
+
 def test_same_seed_same_samples(scene, backend):
     p1 = _planner(scene, backend, seed=7, num_samples=8)
     p2 = _planner(scene, backend, seed=7, num_samples=8)

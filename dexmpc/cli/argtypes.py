@@ -23,6 +23,21 @@ def number(*, allow_zero: bool = False, what: str = "number") -> Callable[[str],
     return parse
 
 
+def fraction(*, what: str = "fraction") -> Callable[[str], float]:
+    """A float in [0, 1)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not 0.0 <= value < 1.0:  # also rejects nan
+            raise argparse.ArgumentTypeError(f"{what} must be in [0, 1) (got {text!r})")
+        return value
+
+    return parse
+
+
 def integer(low: int, high: int | None = None) -> Callable[[str], int]:
     """An int in [low, high] (no upper bound when high is None)."""
 

@@ -29,7 +29,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from dexmpc.cli import adapt_cmd, eval_cmd, search_cmd
-from dexmpc.cli.argtypes import integer, non_negative_seconds, number, positive_seconds
+from dexmpc.cli.argtypes import fraction, integer, non_negative_seconds, number, positive_seconds
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.official import ModelLoadError
 from dexmpc.planners.predictive_sampling import PlannerConfig
@@ -141,6 +141,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     plan.add_argument(
         "--plan-iterations", type=integer(1, 64), help="lock-step planner iterations per 1/30 s control period"
+    )
+    plan.add_argument(
+        "--noise-correlation",
+        type=fraction(what="noise correlation"),
+        help="share of the noise common to all actuators, in [0, 1)",
     )
     run.set_defaults(func=_cmd_run)
 
@@ -307,6 +312,7 @@ PLANNER_FLAGS = {
     "horizon": "horizon",
     "sigma": "sigma",
     "plan_iterations": "iterations",
+    "noise_correlation": "noise_correlation",
 }
 
 

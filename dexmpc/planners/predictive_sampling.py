@@ -2,7 +2,8 @@
 
 Each iteration: re-time the nominal spline to now (knots at now + k * H / (S - 1), values taken
 from the previous nominal), draw K - 1 candidates knots + sigma * (half the control range) * N(0, 1)
-(mjpc's scaling), clamp to the control limits, keep the un-noised nominal as candidate 0, roll all
+(mjpc's scaling; optionally part of each knot's noise shared by all actuators, see
+`noise_correlation`), clamp to the control limits, keep the un-noised nominal as candidate 0, roll all
 K out for T steps from the current state, and make the lowest-cost candidate the new nominal.
 Candidates whose rollout diverges (non-finite or exploding state) cost +inf and are never chosen.
 """
@@ -39,6 +40,11 @@ class PlannerConfig(BaseModel):
     # iterates as fast as it can, several times per control period (real-time mode here: ~5 for
     # K=10, T=25 on 2 cores), so 1 understates what a real-time planner does; Table I says nothing.
     iterations: int = Field(1, ge=1, le=64)
+    # Fraction rho of each knot's noise variance shared by all actuators: noise = sqrt(1 - rho) *
+    # independent + sqrt(rho) * one common N(0, 1) per candidate and knot, so every actuator's
+    # marginal noise is unchanged. 0 is mjpc's independent noise. Why: a motion that needs many
+    # actuators to move together (a four-finger flick) is almost never drawn independently.
+    noise_correlation: float = Field(0.0, ge=0.0, lt=1.0)
 
 
 @dataclass
@@ -101,6 +107,10 @@ class PredictiveSampling:
         knot_times, knots = self.nominal
         nominal = spline.evaluate(knot_times, knots[None], times, cfg.order)[0]
         noise = self.rng.standard_normal((cfg.num_samples - 1, cfg.num_knots, self.low.size))
+        if cfg.noise_correlation > 0:  # drawn only when used, so rho = 0 keeps mjpc's random stream
+            shared = self.rng.standard_normal((cfg.num_samples - 1, cfg.num_knots, 1))
+            rho = cfg.noise_correlation
+            noise = np.sqrt(1.0 - rho) * noise + np.sqrt(rho) * shared
         candidates = np.concatenate([nominal[None], nominal[None] + noise * self.noise_scale])
         np.clip(candidates, self.low, self.high, out=candidates)
         return times, candidates
