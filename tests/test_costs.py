@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import tomllib
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -366,3 +368,19 @@ def test_a_weights_file_that_is_not_text_is_a_config_error(tmp_path):
     path.write_bytes(b"\xff\xfe\x00bad")
     with pytest.raises(ConfigError, match="is not text"):
         load_cost_config(path, RollingTask.default_cost)
+
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples" / "weights"
+
+
+@pytest.mark.parametrize("path", sorted(EXAMPLES.glob("*.toml")), ids=lambda p: p.stem)
+def test_example_weight_files_set_every_term_they_name(path):
+    """Each example is the paper's full set for its task, so it overrides every default it names."""
+    from dexmpc.tasks.registry import get_task_class
+
+    task = get_task_class(path.stem.removesuffix("_paper"))
+    cost = load_cost_config(path, task.default_cost)
+    named = tomllib.loads(path.read_text())
+    for term, value in named.items():
+        got = getattr(cost.weights, term)
+        np.testing.assert_allclose(np.atleast_1d(got), np.atleast_1d(value), err_msg=f"{path.name}: {term}")

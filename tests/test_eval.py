@@ -19,6 +19,7 @@ from dexmpc.runtime.evaluate import (
     run_episodes,
     write_outputs,
 )
+from dexmpc.tasks.flipping import FlippingTask
 
 ROLLING = [f"rolling_{a}" for a in ("+x", "-x", "+y", "-y", "+z", "-z")]
 RUN_KEYS = {"task", "metrics", "config", "timing", "video", "simulated_s", "interrupted"}
@@ -71,7 +72,8 @@ def test_eval_writes_results_markdown_and_plots(tmp_path, capsys):
         iterations = entry["config"]["planner"]["iterations"]
         assert entry["timing"]["planner_iterations"] == 9 * iterations
     assert results["rolling_-x"]["config"]["planner"]["iterations"] == 4  # rolling's per-axis defaults
-    assert results["flipping"]["config"]["planner"]["iterations"] == 1
+    # flipping's defaults (shared noise, 2 iterations, 0.4-s horizon) are what the eval planned with
+    assert results["flipping"]["config"]["planner"] == FlippingTask.planner_defaults.model_dump()
     assert results["rolling_-z"]["config"]["task_options"]["axis"] == "-z"
     assert "rotational_velocity_rad_s" in results["rolling_+x"]["metrics"]
     assert {"flip_height_m", "flips_per_minute", "drops_per_minute"} <= set(results["flipping"]["metrics"])

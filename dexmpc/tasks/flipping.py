@@ -40,12 +40,13 @@ PAPER_ARM_FLIP_WEIGHTS = Weights(
 
 
 # Our flipping defaults (the hand alone), measured against the paper's (600 s, seed 0: 3.9 cm,
-# 1.8 flips/min, 50.6 drops/min): In Hand y raised 500 -> 50000 (most drops go over the side
-# edges), sigma 0.6 instead of Table I's 0.2 (with 0.2 the knots creep and a full finger flick is
-# never sampled) and the Flat Hand target a shallow tray (TRAY_POSE). 600 s, seed 0: 12.5 cm,
-# 1.6 flips/min, 3.8 drops/min (In Hand y 5000: 9.7 cm, 2.3, 15.3; y chosen on seed 1 among 5e3,
-# 5e4, 2e5). The paper's set: examples/weights/flipping_paper.toml with --sigma 0.2.
-TUNED_FLIP_WEIGHTS = PAPER_FLIP_WEIGHTS.model_copy(update={"in_hand": (500.0, 50000.0, 0.0)})
+# 1.8 flips/min, 50.6 drops/min). With independent planner noise no In Hand y value flipped more
+# than ~2 times a minute (y 5e4 with sigma 0.6: 12.5 cm, 1.6 flips/min, 3.8 drops/min). With
+# noise shared across the fingers (FlippingTask.planner_defaults) the planner flicks; then In Hand
+# (2000, 2e5, 0) keeps the ball over the palm (most drops go over the fingertips and side edges)
+# and Height 600 keeps it flipping. Chosen on seeds 1-2 (30-60 s runs); 600 s, seed 0: 10.9 cm,
+# 39.5 flips/min, 7.6 drops/min. See the README.
+TUNED_FLIP_WEIGHTS = PAPER_FLIP_WEIGHTS.model_copy(update={"in_hand": (2000.0, 200000.0, 0.0), "height": 600.0})
 
 # Flat Hand's target for flipping: finger MCP hinges at 0.2 rad, all else straight. Fully flat
 # fingers on the fingertips-down mount let the ball roll off the tips, and a flick from them throws
@@ -55,7 +56,13 @@ TRAY_POSE = np.array([0.0, 0.0, 0.0, 0.2, 0.0, 0.2, 0.0, 0.2, 0.0, 0.2, 0.0])
 
 class FlippingTask(Task):
     name = "flipping"
-    planner_defaults = PlannerConfig(order=0, num_knots=5, num_samples=10, horizon=25, sigma=0.6)
+    # Table I's O, S, K; 90 % of the noise variance shared by all actuators (a flick moves four MCPs
+    # together, which independent samples almost never do), sigma 0.6 (a full flick in one draw),
+    # a 0.4-s horizon (sees most of a flight; 0.25 s throws it off the fingertips, 0.5 s only hops)
+    # and 2 iterations per control step.
+    planner_defaults = PlannerConfig(
+        order=0, num_knots=5, num_samples=10, horizon=40, sigma=0.6, iterations=2, noise_correlation=0.9
+    )
     default_cost = CostConfig(weights=TUNED_FLIP_WEIGHTS)
     default_target_height = 0.15
     drop_distance = None  # in flight the ball is far from the palm without being lost
@@ -80,11 +87,17 @@ class FlippingArmTask(FlippingTask):
     """Flipping with the hand on a Panda arm; the target is the middle of the paper's 8-12 cm band."""
 
     name = "flipping_arm"
-    # Table I's O, S, K, T; sigma 0.2 instead of 0.1 and 3 planner iterations per control step
-    # (chosen on seeds 1-2 over 20 s: 3-15 drops/min instead of 57-81). 600 s, seed 0: 3.9 cm,
-    # 5 flips/min, 7.7 drops/min; with Table I's sigma 0.1 and one iteration: 4.8 cm, 0.4, 33.
-    planner_defaults = PlannerConfig(order=2, num_knots=8, num_samples=10, horizon=25, sigma=0.2, iterations=3)
-    default_cost = CostConfig(weights=PAPER_ARM_FLIP_WEIGHTS)
+    # Table I's O, S, K; like the hand alone, 90 % shared noise, a 0.4-s horizon and 2 iterations
+    # per control step, sigma 0.4. 600 s, seed 0: 6.4 cm, 10.5 flips/min, 1.8 drops/min (Table I's
+    # sigma 0.1 and independent noise: 4.8 cm, 0.4, 33; sigma 0.2 with 3 iterations: 3.9 cm, 5,
+    # 7.7). Chosen on seeds 1-2 over 20 s among 18 settings; see the README.
+    planner_defaults = PlannerConfig(
+        order=2, num_knots=8, num_samples=10, horizon=40, sigma=0.4, iterations=2, noise_correlation=0.9
+    )
+    # the paper's arm weights with In Hand (2000, 2e5, 0) and Height 300 as for the hand alone
+    default_cost = CostConfig(
+        weights=PAPER_ARM_FLIP_WEIGHTS.model_copy(update={"in_hand": (2000.0, 200000.0, 0.0), "height": 300.0})
+    )
     default_target_height = 0.10
     scene_overrides: ClassVar[dict] = {"arm": True}
     # on the arm the tray and a stronger side pull did not help (30 s: more drops): the paper's flat hand
