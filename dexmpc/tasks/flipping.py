@@ -43,10 +43,10 @@ PAPER_ARM_FLIP_WEIGHTS = Weights(
 # 1.8 flips/min, 50.6 drops/min). With independent planner noise no In Hand y value flipped more
 # than ~2 times a minute (y 5e4 with sigma 0.6: 12.5 cm, 1.6 flips/min, 3.8 drops/min). With
 # noise shared across the fingers (FlippingTask.planner_defaults) the planner flicks; then In Hand
-# (2000, 2e5, 0) keeps the ball over the palm (most drops go over the fingertips and side edges)
-# and Height 600 keeps it flipping. Chosen on seeds 1-2 (30-60 s runs); 600 s, seed 0: 10.9 cm,
-# 39.5 flips/min, 7.6 drops/min. See the README.
-TUNED_FLIP_WEIGHTS = PAPER_FLIP_WEIGHTS.model_copy(update={"in_hand": (2000.0, 200000.0, 0.0), "height": 600.0})
+# (3000, 2e5, 0) keeps the ball over the palm (most drops go over the fingertips and side edges)
+# and Height 900 keeps it flipping. Chosen on seeds 1-2 (30-60 s runs); 600 s, seed 0: 11.6 cm,
+# 51.4 flips/min, 5.4 drops/min. See the README.
+TUNED_FLIP_WEIGHTS = PAPER_FLIP_WEIGHTS.model_copy(update={"in_hand": (3000.0, 200000.0, 0.0), "height": 900.0})
 
 # Flat Hand's target for flipping: finger MCP hinges at 0.2 rad, all else straight. Fully flat
 # fingers on the fingertips-down mount let the ball roll off the tips, and a flick from them throws
@@ -56,12 +56,13 @@ TRAY_POSE = np.array([0.0, 0.0, 0.0, 0.2, 0.0, 0.2, 0.0, 0.2, 0.0, 0.2, 0.0])
 
 class FlippingTask(Task):
     name = "flipping"
-    # Table I's O, S, K; 90 % of the noise variance shared by all actuators (a flick moves four MCPs
+    # Table I's O, S; 90 % of the noise variance shared by all actuators (a flick moves four MCPs
     # together, which independent samples almost never do), sigma 0.6 (a full flick in one draw),
-    # a 0.4-s horizon (sees most of a flight; 0.25 s throws it off the fingertips, 0.5 s only hops)
-    # and 2 iterations per control step.
+    # a 0.4-s horizon (sees most of a flight; 0.25 s throws it off the fingertips, 0.5 s only hops),
+    # 2 iterations per control step and K = 20 (with K = 10, In Hand x 2000 and Height 600, seeds
+    # 1-2 at 60 s: 10.6 cm, 48 flips/min, 6 drops/min; K = 20 and these weights: 12.5, 57.5, 4).
     planner_defaults = PlannerConfig(
-        order=0, num_knots=5, num_samples=10, horizon=40, sigma=0.6, iterations=2, noise_correlation=0.9
+        order=0, num_knots=5, num_samples=20, horizon=40, sigma=0.6, iterations=2, noise_correlation=0.9
     )
     default_cost = CostConfig(weights=TUNED_FLIP_WEIGHTS)
     default_target_height = 0.15
@@ -94,7 +95,7 @@ class FlippingArmTask(FlippingTask):
     planner_defaults = PlannerConfig(
         order=2, num_knots=8, num_samples=10, horizon=40, sigma=0.4, iterations=2, noise_correlation=0.9
     )
-    # the paper's arm weights with In Hand (2000, 2e5, 0) and Height 300 as for the hand alone
+    # the paper's arm weights with a stronger In Hand (2000, 2e5, 0) and Height 300 (cf. the hand alone)
     default_cost = CostConfig(
         weights=PAPER_ARM_FLIP_WEIGHTS.model_copy(update={"in_hand": (2000.0, 200000.0, 0.0), "height": 300.0})
     )
