@@ -13,10 +13,10 @@ dexmpc run rolling --axis -y --duration 120 --seed 0 --json "$out/rolling_-y_120
 dexmpc eval --tasks rolling --duration 60 --seed 0 --workers 2 --out "$out/eval_rolling_60s"
 
 # Lock-step real-time factor (10 s, 2 rollout threads): each task's Table I config, then the
-# defaults where they differ in cost (planner iterations per control step, flipping's longer horizon)
+# defaults where they differ in cost (planner iterations per control step; flipping's K, horizon and shared noise)
 dexmpc run rolling --duration 10 --seed 0 --nthread 2 --sigma 0.1 --plan-iterations 1 --json "$out/rtf_rolling_table1.json"
-dexmpc run flipping --duration 10 --seed 0 --nthread 2 --sigma 0.2 --horizon 25 --plan-iterations 1 --noise-correlation 0 --json "$out/rtf_flipping_table1.json"
-dexmpc run flipping_arm --duration 10 --seed 0 --nthread 2 --sigma 0.1 --plan-iterations 1 --json "$out/rtf_flipping_arm_table1.json"
+dexmpc run flipping --duration 10 --seed 0 --nthread 2 --samples 10 --sigma 0.2 --horizon 25 --plan-iterations 1 --noise-correlation 0 --json "$out/rtf_flipping_table1.json"
+dexmpc run flipping_arm --duration 10 --seed 0 --nthread 2 --sigma 0.1 --horizon 25 --plan-iterations 1 --noise-correlation 0 --json "$out/rtf_flipping_arm_table1.json"
 dexmpc run catching --duration 10 --seed 0 --nthread 2 --json "$out/rtf_catching.json"
 dexmpc run rolling --duration 10 --seed 0 --nthread 2 --json "$out/rtf_rolling_defaults.json"
 dexmpc run flipping_arm --duration 10 --seed 0 --nthread 2 --json "$out/rtf_flipping_arm_defaults.json"
