@@ -7,14 +7,18 @@ import math
 from collections.abc import Callable
 
 
+def _float(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+
+
 def number(*, allow_zero: bool = False, what: str = "number") -> Callable[[str], float]:
     """A finite float > 0 (or >= 0 with allow_zero); `what` names it in the error message."""
 
     def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        value = _float(text)
         if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
             bound = ">= 0" if allow_zero else "> 0"
             raise argparse.ArgumentTypeError(f"must be a finite {what} {bound} (got {text!r})")
@@ -27,10 +31,7 @@ def fraction(*, what: str = "fraction") -> Callable[[str], float]:
     """A float in [0, 1)."""
 
     def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        value = _float(text)
         if not 0.0 <= value < 1.0:  # also rejects nan
             raise argparse.ArgumentTypeError(f"{what} must be in [0, 1) (got {text!r})")
         return value
