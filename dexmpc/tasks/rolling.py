@@ -68,10 +68,13 @@ class AxisTuning:
 # drops/min) and to 1e5 about +z (2.6e4: 0.6 drops/min). About -x: 4 iterations and Orientation
 # 120 instead of 241 (240 s, seeds 1 and 2: 1.86 and 1.69 rad/s, no drops; 3 iterations, 241:
 # 0.68 at 300 s on seed 1, stalling after 200 s; 3 iterations, 120: 0.33 at 600 s on seed 0).
+# About +y: sigma 0.2 and 4 iterations instead of 0.1 and 2 (300 s, seeds 1 and 2: 1.15 and 1.18
+# rad/s, 0 and 0.2 drops/min; 3 iterations: 0.97 and 1.01; sigma 0.1, 2 iterations at 60 s: 0.58
+# and 0.63, and 0.50 at 600 s on seed 0).
 AXIS_TUNING: dict[str, AxisTuning] = {
     "+x": AxisTuning(_tuned((30175.3, 319824.5, 2897.2), 93.0, 16.1, 14.9), 0.2, 2),
     "-x": AxisTuning(_tuned((26456.7, 672199.8, 1728.9), 120.0, 14.8, 11.4), 0.185, 4),
-    "+y": AxisTuning(_tuned((20000.0, 1000000.0, 1000.0), 20.0, 10.0, 10.0), 0.1, 2),
+    "+y": AxisTuning(_tuned((20000.0, 1000000.0, 1000.0), 20.0, 10.0, 10.0), 0.2, 4),
     "-y": AxisTuning(_tuned((6215.2, 1079889.5, 12366.4), 201.8, 10.7, 20.7), 0.331, 2),
     "+z": AxisTuning(_tuned((42084.0, 100000.0, 1967.0), 18.9, 7.3, 11.5), 0.182, 2),
     "-z": AxisTuning(_tuned((11085.0, 169457.0, 4375.0), 21.1, 30.6, 10.7), 0.127, 2),
