@@ -127,6 +127,14 @@ def test_in_hand_per_axis_weights_with_another_norm(scene):
     assert _terms(obj, _sensors(scene, ball_pos=[-0.1, 0.2, -0.3]))["in_hand"] == pytest.approx(1.4)
 
 
+def test_in_hand_pulls_toward_the_targets_in_hand_point(scene):
+    point = np.array([-0.02, 0.01, 0.0])
+    obj = _objective(scene, Targets(hold_pose=HOLD_POSE.copy(), in_hand_point=point), in_hand=(1000, 1000, 1000))
+    # the ball at the point costs nothing; at the palm's optimal point 1000 * (0.02^2 + 0.01^2) = 0.5
+    assert _only(_terms(obj, _sensors(scene, ball_pos=point)), "in_hand") == pytest.approx(0.0)
+    assert _terms(obj, _sensors(scene, ball_pos=[0.0, 0.0, 0.0]))["in_hand"] == pytest.approx(0.5)
+
+
 def test_orientation_quaternion_distance(scene):
     obj = _objective(scene, orientation=20)
     quarter_turn_z = np.array([math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)])

@@ -404,3 +404,17 @@ def test_flipping_aims_its_flat_hand_term_at_the_tray_and_the_arm_at_a_flat_hand
     names = [scene.model.actuator(int(i)).name for i in bent]
     assert names == [f"{f}_mcp" for f in ("index", "middle", "ring", "pinky")]
     assert np.all(TRAY_POSE[bent] <= scene.ctrl_high[bent])
+
+
+def test_flipping_pulls_the_ball_wristward_of_the_palm_point_and_the_arm_does_not(scene, arm_scene):
+    hand, arm = FlippingTask(scene), FlippingArmTask(arm_scene)
+    assert hand.targets.in_hand_point[0] < 0  # toward the wrist (hand -x), away from the fingertips
+    np.testing.assert_array_equal(hand.targets.in_hand_point[1:], 0.0)
+    np.testing.assert_array_equal(arm.targets.in_hand_point, 0.0)
+    # the task's copy: retargeting one episode leaves the class default alone
+    hand.targets.in_hand_point[0] = 0.5
+    assert FlippingTask(scene).targets.in_hand_point[0] < 0
+    # the In Hand residual is measured from that point
+    data = np.zeros(scene.model.nsensordata)
+    data[scene.sensors["ball_pos"]] = FlippingTask(scene).targets.in_hand_point
+    assert FlippingTask(scene).objective.term_costs(data)["in_hand"] == 0.0

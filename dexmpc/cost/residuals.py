@@ -19,6 +19,8 @@ class Targets:
 
     ball_quat: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
     height: float = 0.0  # ball height above its resting point in the palm (hand z, m)
+    # where In Hand pulls the ball: offset from its resting point in the palm (hand frame, m)
+    in_hand_point: np.ndarray = field(default_factory=lambda: np.zeros(3))
     hold_pose: np.ndarray = field(default_factory=lambda: np.zeros(11))
     flat_pose: np.ndarray = field(default_factory=lambda: np.zeros(11))
 
@@ -64,7 +66,7 @@ def residuals(scene: Scene, sensordata: np.ndarray, targets: Targets) -> dict[st
     ball_pos = scene.sensor(sensordata, "ball_pos")
     hand_q = scene.sensor(sensordata, "hand_qpos")
     out = {
-        "in_hand": ball_pos,
+        "in_hand": ball_pos - targets.in_hand_point,
         "orientation": quat_difference(scene.sensor(sensordata, "ball_quat"), targets.ball_quat),
         "linear_velocity": scene.sensor(sensordata, "ball_linvel"),
         "height": ball_pos[..., 2:3] - targets.height,

@@ -45,13 +45,19 @@ PAPER_ARM_FLIP_WEIGHTS = Weights(
 # noise shared across the fingers (FlippingTask.planner_defaults) the planner flicks; then In Hand
 # (3000, 2e5, 0) keeps the ball over the palm (most drops go over the fingertips and side edges)
 # and Height 900 keeps it flipping. Chosen on seeds 1-2 (30-60 s runs); 600 s, seed 0: 11.6 cm,
-# 51.4 flips/min, 5.4 drops/min. See the README.
+# 51.4 flips/min, 5.4 drops/min; with FLIP_IN_HAND_POINT (below) 11.5 cm, 46.4, 3.1. See the README.
 TUNED_FLIP_WEIGHTS = PAPER_FLIP_WEIGHTS.model_copy(update={"in_hand": (3000.0, 200000.0, 0.0), "height": 900.0})
 
 # Flat Hand's target for flipping: finger MCP hinges at 0.2 rad, all else straight. Fully flat
 # fingers on the fingertips-down mount let the ball roll off the tips, and a flick from them throws
 # it forward off the hand; from this tray a full MCP flick sends it up ~14 cm and back onto the palm.
 TRAY_POSE = np.array([0.0, 0.0, 0.0, 0.2, 0.0, 0.2, 0.0, 0.2, 0.0, 0.2, 0.0])
+
+# Where In Hand pulls the ball when flipping: 2 cm wristward of the palm's optimal point. Most
+# drops are balls that land on the fingers and roll off the tips of the fingertips-down hand;
+# aiming the throws back halves them (60-120 s, seeds 1-4, means: 2.75 drops/min against 6.4, 53
+# flips/min against 52, 10.8 cm flips against 12.4; 3 cm on seeds 1-2: 2 drops/min, 48 flips/min).
+FLIP_IN_HAND_POINT = np.array([-0.02, 0.0, 0.0])
 
 
 class FlippingTask(Task):
@@ -68,12 +74,14 @@ class FlippingTask(Task):
     default_target_height = 0.15
     drop_distance = None  # in flight the ball is far from the palm without being lost
     flat_pose: ClassVar[np.ndarray] = TRAY_POSE
+    in_hand_point: ClassVar[np.ndarray] = FLIP_IN_HAND_POINT
 
     def __init__(self, scene: Scene, cost: CostConfig | None = None, target_height: float | None = None) -> None:
         super().__init__(scene, cost)
         self.target_height = float(self.default_target_height if target_height is None else target_height)
         self.targets.height = self.target_height
         self.targets.flat_pose = self.flat_pose.copy()
+        self.targets.in_hand_point = self.in_hand_point.copy()
 
     def metrics(self, log: EpisodeLog, duration: float) -> dict[str, float]:
         data = log.array()
@@ -103,3 +111,5 @@ class FlippingArmTask(FlippingTask):
     scene_overrides: ClassVar[dict] = {"arm": True}
     # on the arm the tray and a stronger side pull did not help (30 s: more drops): the paper's flat hand
     flat_pose: ClassVar[np.ndarray] = FLAT_POSE
+    # nor did moving In Hand's point wristward (60 s, seeds 1-2: 14-15 drops/min against 1-8)
+    in_hand_point: ClassVar[np.ndarray] = np.zeros(3)
