@@ -413,8 +413,9 @@ def test_flipping_pulls_the_ball_wristward_of_the_palm_point_and_the_arm_does_no
     np.testing.assert_array_equal(arm.targets.in_hand_point, 0.0)
     # the task's copy: retargeting one episode leaves the class default alone
     hand.targets.in_hand_point[0] = 0.5
-    assert FlippingTask(scene).targets.in_hand_point[0] < 0
+    fresh = FlippingTask(scene)
+    assert fresh.targets.in_hand_point[0] < 0
     # the In Hand residual is measured from that point
     data = np.zeros(scene.model.nsensordata)
-    data[scene.sensors["ball_pos"]] = FlippingTask(scene).targets.in_hand_point
-    assert FlippingTask(scene).objective.term_costs(data)["in_hand"] == 0.0
+    data[scene.sensors["ball_pos"]] = fresh.targets.in_hand_point
+    assert fresh.objective.term_costs(data)["in_hand"] == 0.0

@@ -56,7 +56,7 @@ TRAY_POSE = np.array([0.0, 0.0, 0.0, 0.2, 0.0, 0.2, 0.0, 0.2, 0.0, 0.2, 0.0])
 # Where In Hand pulls the ball when flipping: 2 cm wristward of the palm's optimal point. Most
 # drops are balls that land on the fingers and roll off the tips of the fingertips-down hand;
 # aiming the throws back halves them (60-120 s, seeds 1-4, means: 2.75 drops/min against 6.4, 53
-# flips/min against 52, 10.8 cm flips against 12.4; 3 cm on seeds 1-2: 2 drops/min, 48 flips/min).
+# flips/min against 52, 10.8 cm flips against 12.4; 3 cm on seeds 1-2: 2 drops/min, 48.5 flips/min).
 FLIP_IN_HAND_POINT = np.array([-0.02, 0.0, 0.0])
 
 
