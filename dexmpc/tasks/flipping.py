@@ -44,9 +44,10 @@ PAPER_ARM_FLIP_WEIGHTS = Weights(
 # than ~2 times a minute (y 5e4 with sigma 0.6: 12.5 cm, 1.6 flips/min, 3.8 drops/min). With
 # noise shared across the fingers (FlippingTask.planner_defaults) the planner flicks; then In Hand
 # (3000, 2e5, 0) keeps the ball over the palm (most drops go over the fingertips and side edges)
-# and Height 900 keeps it flipping. Chosen on seeds 1-2 (30-60 s runs); 600 s, seed 0: 11.6 cm,
-# 51.4 flips/min, 5.4 drops/min; with FLIP_IN_HAND_POINT (below) 11.5 cm, 46.4, 3.1. See the README.
-TUNED_FLIP_WEIGHTS = PAPER_FLIP_WEIGHTS.model_copy(update={"in_hand": (3000.0, 200000.0, 0.0), "height": 900.0})
+# and Height keeps it flipping: 900 with a 0.4-s horizon (600 s, seed 0: 11.6 cm, 51.4 flips/min,
+# 5.4 drops/min; with FLIP_IN_HAND_POINT, below, 11.5 cm, 46.4, 3.1), now 2000 with the 0.5-s
+# horizon and 18-cm target of FlippingTask (Height 1500 there: 34-40 flips/min). See the README.
+TUNED_FLIP_WEIGHTS = PAPER_FLIP_WEIGHTS.model_copy(update={"in_hand": (3000.0, 200000.0, 0.0), "height": 2000.0})
 
 # Flat Hand's target for flipping: finger MCP hinges at 0.2 rad, all else straight. Fully flat
 # fingers on the fingertips-down mount let the ball roll off the tips, and a flick from them throws
@@ -64,14 +65,17 @@ class FlippingTask(Task):
     name = "flipping"
     # Table I's O, S; 90 % of the noise variance shared by all actuators (a flick moves four MCPs
     # together, which independent samples almost never do), sigma 0.6 (a full flick in one draw),
-    # a 0.4-s horizon (sees most of a flight; 0.25 s throws it off the fingertips, 0.5 s only hops),
-    # 2 iterations per control step and K = 20 (with K = 10, In Hand x 2000 and Height 600, seeds
-    # 1-2 at 60 s: 10.6 cm, 48 flips/min, 6 drops/min; K = 20 and these weights: 12.5, 57.5, 4).
+    # a 0.5-s horizon (sees a whole flight and the landing; 0.25 s throws the ball off the
+    # fingertips), 2 iterations per control step and K = 20 (with K = 10, In Hand x 2000 and Height
+    # 600, seeds 1-2 at 60 s: 10.6 cm, 48 flips/min, 6 drops/min; K = 20: 12.5, 57.5, 4). A 0.5-s
+    # horizon with Height 900 only hops the ball; with Height 2000 and an 18-cm target it drops
+    # about half as often as the 0.4-s one (seeds 1-4, 60-120 s, means: 1.5 drops/min against 2.75,
+    # 57.5 flips/min against 53, 10.75 cm against 10.8; see the README).
     planner_defaults = PlannerConfig(
-        order=0, num_knots=5, num_samples=20, horizon=40, sigma=0.6, iterations=2, noise_correlation=0.9
+        order=0, num_knots=5, num_samples=20, horizon=50, sigma=0.6, iterations=2, noise_correlation=0.9
     )
     default_cost = CostConfig(weights=TUNED_FLIP_WEIGHTS)
-    default_target_height = 0.15
+    default_target_height = 0.18
     drop_distance = None  # in flight the ball is far from the palm without being lost
     flat_pose: ClassVar[np.ndarray] = TRAY_POSE
     in_hand_point: ClassVar[np.ndarray] = FLIP_IN_HAND_POINT
@@ -96,8 +100,8 @@ class FlippingArmTask(FlippingTask):
     """Flipping with the hand on a Panda arm; the target is the middle of the paper's 8-12 cm band."""
 
     name = "flipping_arm"
-    # Table I's O, S, K; like the hand alone, 90 % shared noise, a 0.4-s horizon and 2 iterations
-    # per control step, sigma 0.4. 600 s, seed 0: 6.4 cm, 10.5 flips/min, 1.8 drops/min (Table I's
+    # Table I's O, S, K; like the hand alone, 90 % shared noise and 2 iterations per control step;
+    # a 0.4-s horizon, sigma 0.4. 600 s, seed 0: 6.4 cm, 10.5 flips/min, 1.8 drops/min (Table I's
     # sigma 0.1 and independent noise: 4.8 cm, 0.4, 33; sigma 0.2 with 3 iterations: 3.9 cm, 5,
     # 7.7). Chosen on seeds 1-2 over 20 s among 18 settings; see the README.
     planner_defaults = PlannerConfig(
