@@ -46,11 +46,16 @@ class Task(ABC):
     scene_overrides: ClassVar[dict] = {}  # SceneOptions fields this task needs (e.g. an arm)
     handles_drops: bool = True  # the loop re-places a dropped ball; a task may manage it itself
     drop_distance: float | None = 0.12  # m; None for tasks whose ball flies (it may be far, not lost)
+    # the task's fixed targets, copied into each instance's Targets (an episode may retarget its own)
+    flat_pose: ClassVar[np.ndarray] = FLAT_POSE  # Flat Hand's pose
+    in_hand_point: ClassVar[np.ndarray] = np.zeros(3)  # In Hand's point, from the palm's optimal point
 
     def __init__(self, scene: Scene, cost: CostConfig | None = None) -> None:
         self.scene = scene
         self.cost = cost or self.default_cost
-        self.targets = Targets(hold_pose=HOLD_POSE.copy(), flat_pose=FLAT_POSE.copy())
+        self.targets = Targets(
+            hold_pose=HOLD_POSE.copy(), flat_pose=self.flat_pose.copy(), in_hand_point=self.in_hand_point.copy()
+        )
         self.objective = Objective(scene, self.cost, self.targets)
 
     @classmethod

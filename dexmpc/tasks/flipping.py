@@ -84,8 +84,6 @@ class FlippingTask(Task):
         super().__init__(scene, cost)
         self.target_height = float(self.default_target_height if target_height is None else target_height)
         self.targets.height = self.target_height
-        self.targets.flat_pose = self.flat_pose.copy()
-        self.targets.in_hand_point = self.in_hand_point.copy()
 
     def metrics(self, log: EpisodeLog, duration: float) -> dict[str, float]:
         data = log.array()
