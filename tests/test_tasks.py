@@ -392,13 +392,12 @@ def test_bad_axis_fails_before_anything_is_built():
         RollingTask.defaults_for(axis="w")
 
 
-def test_flipping_aims_its_flat_hand_term_at_the_tray_and_the_arm_at_a_flat_hand(scene, arm_scene):
-    from dexmpc.tasks.base import FLAT_POSE
+def test_both_flipping_tasks_aim_their_flat_hand_term_at_the_tray(scene, arm_scene):
     from dexmpc.tasks.flipping import TRAY_POSE
 
     hand, arm = FlippingTask(scene), FlippingArmTask(arm_scene)
     np.testing.assert_array_equal(hand.targets.flat_pose, TRAY_POSE)
-    np.testing.assert_array_equal(arm.targets.flat_pose, FLAT_POSE)
+    np.testing.assert_array_equal(arm.targets.flat_pose, TRAY_POSE)
     # the tray bends only the finger MCPs, within their range
     bent = np.flatnonzero(TRAY_POSE)
     names = [scene.model.actuator(int(i)).name for i in bent]
@@ -406,11 +405,11 @@ def test_flipping_aims_its_flat_hand_term_at_the_tray_and_the_arm_at_a_flat_hand
     assert np.all(TRAY_POSE[bent] <= scene.ctrl_high[bent])
 
 
-def test_flipping_pulls_the_ball_wristward_of_the_palm_point_and_the_arm_does_not(scene, arm_scene):
+def test_flipping_pulls_the_ball_wristward_of_the_palm_point(scene, arm_scene):
     hand, arm = FlippingTask(scene), FlippingArmTask(arm_scene)
     assert hand.targets.in_hand_point[0] < 0  # toward the wrist (hand -x), away from the fingertips
     np.testing.assert_array_equal(hand.targets.in_hand_point[1:], 0.0)
-    np.testing.assert_array_equal(arm.targets.in_hand_point, 0.0)
+    np.testing.assert_array_equal(arm.targets.in_hand_point, hand.targets.in_hand_point)
     # the task's copy: retargeting one episode leaves the class default alone
     hand.targets.in_hand_point[0] = 0.5
     fresh = FlippingTask(scene)

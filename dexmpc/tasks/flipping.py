@@ -13,7 +13,7 @@ import numpy as np
 from dexmpc.cost.weights import CostConfig, Weights
 from dexmpc.models.scene import Scene
 from dexmpc.planners.predictive_sampling import PlannerConfig
-from dexmpc.tasks.base import FLAT_POSE, EpisodeLog, Task
+from dexmpc.tasks.base import EpisodeLog, Task
 from dexmpc.tasks.flip_metrics import flip_metrics
 
 # The paper's exhaustive-search flipping weights (Section IV-A).
@@ -95,23 +95,20 @@ class FlippingTask(Task):
 
 
 class FlippingArmTask(FlippingTask):
-    """Flipping with the hand on a Panda arm; the target is the middle of the paper's 8-12 cm band."""
+    """Flipping with the hand on a Panda arm; the tray, wristward In Hand point and 18-cm Height
+    target of the hand alone, with a far stiffer In Hand x (the paper's band is 8-12 cm)."""
 
     name = "flipping_arm"
-    # Table I's O, S, K; like the hand alone, 90 % shared noise and 2 iterations per control step;
-    # a 0.4-s horizon, sigma 0.4. 600 s, seed 0: 6.4 cm, 10.5 flips/min, 1.8 drops/min (Table I's
-    # sigma 0.1 and independent noise: 4.8 cm, 0.4, 33; sigma 0.2 with 3 iterations: 3.9 cm, 5,
-    # 7.7). Chosen on seeds 1-2 over 20 s among 18 settings; see the README.
+    # Table I's O, S, K; like the hand alone, 90 % shared noise, sigma 0.6 and a 0.5-s horizon;
+    # 3 iterations per control step (2: 60-120 s, seeds 1-4, means 7.7 cm, 115 flips/min, 7.75
+    # drops/min; 3: 8.4 cm, 106, 7.5; the band starts at 8 cm). See the README.
     planner_defaults = PlannerConfig(
-        order=2, num_knots=8, num_samples=10, horizon=40, sigma=0.4, iterations=2, noise_correlation=0.9
+        order=2, num_knots=8, num_samples=10, horizon=50, sigma=0.6, iterations=3, noise_correlation=0.9
     )
-    # the paper's arm weights with a stronger In Hand (2000, 2e5, 0) and Height 300 (cf. the hand alone)
+    # the paper's arm weights with the hand's Height (2000) and In Hand x 25000: on the arm a
+    # weaker x pull lets the flicks fling the ball along the fingers and off (x 3000 with the hand's
+    # planner: 13-16 cm flights, 24-33 flips/min, 11-13 drops/min; 18000: 9.5 drops/min)
     default_cost = CostConfig(
-        weights=PAPER_ARM_FLIP_WEIGHTS.model_copy(update={"in_hand": (2000.0, 200000.0, 0.0), "height": 300.0})
+        weights=PAPER_ARM_FLIP_WEIGHTS.model_copy(update={"in_hand": (25000.0, 200000.0, 0.0), "height": 2000.0})
     )
-    default_target_height = 0.10
     scene_overrides: ClassVar[dict] = {"arm": True}
-    # on the arm the tray and a stronger side pull did not help (30 s: more drops): the paper's flat hand
-    flat_pose: ClassVar[np.ndarray] = FLAT_POSE
-    # nor did moving In Hand's point wristward (60 s, seeds 1-2: 14-15 drops/min against 1-8)
-    in_hand_point: ClassVar[np.ndarray] = np.zeros(3)
