@@ -82,6 +82,37 @@ def test_noise_correlation_shares_noise_across_actuators_and_keeps_each_ones_spr
     assert abs(np.corrcoef(a, b)[0, 1]) < 0.05
 
 
+def test_shared_noise_actuators_limits_the_common_draw_to_those_actuators(scene, backend):
+    sigma, rho, fingers = 0.1, 0.8, (3, 4, 5, 6, 7, 8, 9, 10)
+    planner = _planner(
+        scene, backend, num_samples=2001, sigma=sigma, noise_correlation=rho, shared_noise_actuators=fingers
+    )
+    mid = 0.5 * (scene.ctrl_low + scene.ctrl_high)
+    planner.reset(mid, 0.0)
+    _, cand = planner.sample(0.0)
+    expected_std = sigma * 0.5 * (scene.ctrl_high - scene.ctrl_low)
+    unit = ((cand[1:] - mid) / expected_std).reshape(-1, 11)
+    np.testing.assert_allclose(unit.std(axis=0), 1.0, rtol=0.04)  # every spread unchanged
+    corr = np.corrcoef(unit.T)
+    inside = np.ix_(fingers, fingers)
+    np.testing.assert_allclose(corr[inside][~np.eye(len(fingers), dtype=bool)], rho, atol=0.04)
+    thumb = (0, 1, 2)
+    np.testing.assert_allclose(corr[np.ix_(thumb, fingers)], 0.0, atol=0.04)  # the thumb stays independent
+    np.testing.assert_allclose(corr[np.ix_(thumb, thumb)][~np.eye(3, dtype=bool)], 0.0, atol=0.04)
+
+
+def test_shared_noise_actuators_are_checked():
+    with pytest.raises(ValueError, match="unique"):
+        PlannerConfig(shared_noise_actuators=(3, 3))
+    with pytest.raises(ValueError, match="greater than or equal to 0"):
+        PlannerConfig(shared_noise_actuators=(-1,))
+
+
+def test_shared_noise_actuators_beyond_the_model_are_refused(scene, backend):
+    with pytest.raises(ValueError, match="only 11 actuators"):
+        _planner(scene, backend, noise_correlation=0.5, shared_noise_actuators=(3, 11))
+
+
 def test_zero_noise_correlation_draws_the_same_samples_as_before_it_existed(scene, backend):
     """rho = 0 must not consume extra random numbers, so older seeded runs reproduce."""
     planner = _planner(scene, backend, seed=3, num_samples=6, sigma=0.2)

@@ -12,9 +12,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from dexmpc.planners import spline
 from dexmpc.planners.rollout_backend import RolloutBackend
@@ -45,6 +46,16 @@ class PlannerConfig(BaseModel):
     # marginal noise is unchanged. 0 is mjpc's independent noise. Why: a motion that needs many
     # actuators to move together (a four-finger flick) is almost never drawn independently.
     noise_correlation: float = Field(0.0, ge=0.0, lt=1.0)
+    # Which actuators (indices) take part in the shared draw; None: all. The others keep their
+    # independent noise (e.g. a flick of the four fingers without the thumb swinging with it).
+    shared_noise_actuators: tuple[Annotated[int, Field(ge=0)], ...] | None = None
+
+    @field_validator("shared_noise_actuators")
+    @classmethod
+    def _unique(cls, value: tuple[int, ...] | None) -> tuple[int, ...] | None:
+        if value is not None and len(set(value)) != len(value):
+            raise ValueError("actuator indices must be unique")
+        return value
 
 
 @dataclass
@@ -71,6 +82,10 @@ class PredictiveSampling:
         self.dt = backend.model.opt.timestep
         self.span = config.horizon * self.dt
         self.rng = np.random.default_rng(seed)
+        shared = config.shared_noise_actuators
+        if shared is not None and any(i >= self.low.size for i in shared):
+            raise ValueError(f"shared_noise_actuators {list(shared)}: there are only {self.low.size} actuators")
+        self._shared = slice(None) if shared is None else np.array(shared, dtype=int)
         # (knot times (S,), knot values (S, nu)), swapped as one object so a thread reading the
         # action never sees new times with old values
         self.nominal: tuple[np.ndarray, np.ndarray] = (
@@ -110,7 +125,7 @@ class PredictiveSampling:
         if cfg.noise_correlation > 0:  # drawn only when used, so rho = 0 keeps mjpc's random stream
             shared = self.rng.standard_normal((cfg.num_samples - 1, cfg.num_knots, 1))
             rho = cfg.noise_correlation
-            noise = np.sqrt(1.0 - rho) * noise + np.sqrt(rho) * shared
+            noise[..., self._shared] = np.sqrt(1.0 - rho) * noise[..., self._shared] + np.sqrt(rho) * shared
         candidates = np.concatenate([nominal[None], nominal[None] + noise * self.noise_scale])
         np.clip(candidates, self.low, self.high, out=candidates)
         return times, candidates
