@@ -405,6 +405,13 @@ def test_both_flipping_tasks_aim_their_flat_hand_term_at_the_tray(scene, arm_sce
     assert np.all(TRAY_POSE[bent] <= scene.ctrl_high[bent])
 
 
+def test_the_arm_shares_its_planner_noise_among_the_four_fingers_only(arm_scene):
+    shared = FlippingArmTask.planner_defaults.shared_noise_actuators
+    names = [arm_scene.model.actuator(i).name for i in shared]
+    assert sorted(names) == sorted(f"{f}_{j}" for f in ("index", "middle", "ring", "pinky") for j in ("mcp", "pip"))
+    assert FlippingTask.planner_defaults.shared_noise_actuators is None  # the hand alone: all of them
+
+
 def test_flipping_pulls_the_ball_wristward_of_the_palm_point(scene, arm_scene):
     hand, arm = FlippingTask(scene), FlippingArmTask(arm_scene)
     assert hand.targets.in_hand_point[0] < 0  # toward the wrist (hand -x), away from the fingertips

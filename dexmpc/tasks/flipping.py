@@ -11,6 +11,7 @@ from typing import ClassVar
 import numpy as np
 
 from dexmpc.cost.weights import CostConfig, Weights
+from dexmpc.models.p0_params import ACTUATOR_NAMES
 from dexmpc.models.scene import Scene
 from dexmpc.planners.predictive_sampling import PlannerConfig
 from dexmpc.tasks.base import EpisodeLog, Task
@@ -94,6 +95,10 @@ class FlippingTask(Task):
         return {"target_height_m": self.target_height}
 
 
+# The four fingers' actuators (MCP and PIP of index to pinky): the arm's flick draws them together.
+FINGER_ACTUATORS = tuple(i for i, name in enumerate(ACTUATOR_NAMES) if not name.startswith("thumb"))
+
+
 class FlippingArmTask(FlippingTask):
     """Flipping with the hand on a Panda arm; the tray, wristward In Hand point and 18-cm Height
     target of the hand alone, with a far stiffer In Hand x (the paper's band is 8-12 cm)."""
@@ -101,9 +106,18 @@ class FlippingArmTask(FlippingTask):
     name = "flipping_arm"
     # Table I's O, S, K; like the hand alone, 90 % shared noise, sigma 0.6 and a 0.5-s horizon;
     # 3 iterations per control step (2: 60-120 s, seeds 1-4, means 7.7 cm, 115 flips/min, 7.75
-    # drops/min; 3: 8.4 cm, 106, 7.5; the band starts at 8 cm). See the README.
+    # drops/min; 3: 8.4 cm, 106, 7.5; the band starts at 8 cm); the shared draw moves the four
+    # fingers only, so the thumb and the arm no longer swing with every flick (same seeds: 9.0 cm,
+    # 106 flips/min, 5.25 drops/min). See the README.
     planner_defaults = PlannerConfig(
-        order=2, num_knots=8, num_samples=10, horizon=50, sigma=0.6, iterations=3, noise_correlation=0.9
+        order=2,
+        num_knots=8,
+        num_samples=10,
+        horizon=50,
+        sigma=0.6,
+        iterations=3,
+        noise_correlation=0.9,
+        shared_noise_actuators=FINGER_ACTUATORS,
     )
     # the paper's arm weights with the hand's Height (2000) and In Hand x 25000: on the arm a
     # weaker x pull lets the flicks fling the ball along the fingers and off (x 3000 with the hand's
