@@ -167,6 +167,9 @@ def test_plain_axis_means_positive():
         (["run", "rolling", "--plan-iterations", "0"], "--plan-iterations"),
         (["run", "flipping", "--noise-correlation", "1"], "--noise-correlation"),
         (["run", "flipping", "--noise-correlation", "nan"], "--noise-correlation"),
+        (["run", "flipping", "--shared-actuators", "index_mcp,wrist"], "unknown actuator 'wrist'"),
+        (["run", "flipping", "--shared-actuators", "panda_joint4"], "unknown actuator"),  # no arm here
+        (["run", "flipping", "--shared-actuators", ","], "no actuators"),
     ],
 )
 def test_user_errors(argv, fragment, capsys):
@@ -271,6 +274,21 @@ def test_noise_correlation_flag_reaches_the_planner(tmp_path):
     out = tmp_path / "out.json"
     assert main(["run", "flipping", "--duration", "0.1", "--noise-correlation", "0.5", "--json", str(out)]) == 0
     assert json.loads(out.read_text())["config"]["planner"]["noise_correlation"] == 0.5
+
+
+@pytest.mark.parametrize(
+    ("task", "value", "expected"),
+    [
+        ("flipping", "index_mcp, middle_mcp", [3, 5]),
+        ("flipping_arm", "all", None),  # overrides the arm's fingers-only default
+        ("flipping_arm", "thumb_cmc,panda_joint6", [0, 12]),
+    ],
+)
+def test_shared_actuators_flag_names_the_actuators_of_the_shared_draw(task, value, expected, tmp_path):
+    out = tmp_path / "out.json"
+    argv = ["run", task, "--duration", "0.05", "--shared-actuators", value, "--json", str(out)]
+    assert main(argv) == 0
+    assert json.loads(out.read_text())["config"]["planner"]["shared_noise_actuators"] == expected
 
 
 def test_bad_planner_override_is_a_config_error():

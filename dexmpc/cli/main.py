@@ -145,7 +145,13 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument(
         "--noise-correlation",
         type=fraction(what="noise correlation"),
-        help="share of the noise common to all actuators, in [0, 1)",
+        help="share of the noise variance drawn in common by the shared actuators, in [0, 1)",
+    )
+    plan.add_argument(
+        "--shared-actuators",
+        metavar="NAMES",
+        help="actuators in the shared draw: all, or comma-separated names such as index_mcp,index_pip "
+        "(default: the task's; flipping_arm shares the four fingers' only)",
     )
     run.set_defaults(func=_cmd_run)
 
@@ -313,6 +319,7 @@ PLANNER_FLAGS = {
     "sigma": "sigma",
     "plan_iterations": "iterations",
     "noise_correlation": "noise_correlation",
+    "shared_actuators": "shared_noise_actuators",  # names, resolved against the model by run_task
 }
 
 

@@ -126,6 +126,28 @@ def open_viewer(model: mujoco.MjModel, data: mujoco.MjData) -> Any | None:
         return None
 
 
+def actuator_indices(model: mujoco.MjModel, actuators: Any) -> tuple[int, ...] | None:
+    """Actuators named (or numbered) for the shared noise draw, as indices; "all" or None: None.
+
+    ConfigError (one line, with the valid names) for a name the model lacks or a bad index."""
+    if actuators is None or actuators == "all":
+        return None
+    if isinstance(actuators, str):
+        actuators = [part.strip() for part in actuators.split(",") if part.strip()]
+    names = [model.actuator(i).name for i in range(model.nu)]
+    indices = []
+    for item in actuators:
+        if isinstance(item, str) and item in names:
+            indices.append(names.index(item))
+        elif isinstance(item, int) and not isinstance(item, bool) and 0 <= item < model.nu:
+            indices.append(item)
+        else:
+            raise ConfigError(f"unknown actuator {item!r} for the shared noise; choose from all, {', '.join(names)}")
+    if not indices:
+        raise ConfigError("no actuators named for the shared noise (give names, or all)")
+    return tuple(indices)
+
+
 def run_task(
     task_name: str,
     *,
@@ -195,6 +217,9 @@ def run_task(
         duration = float(getattr(task, "max_duration", DEFAULT_DURATION_S))
     planner_config = task.planner_defaults
     if planner:
+        planner = dict(planner)
+        if "shared_noise_actuators" in planner:
+            planner["shared_noise_actuators"] = actuator_indices(scene.model, planner["shared_noise_actuators"])
         try:
             planner_config = PlannerConfig(**{**planner_config.model_dump(), **planner})
         except ValidationError as exc:
