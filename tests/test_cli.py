@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from dexmpc.cli.main import _join_axis, build_parser, main
+from dexmpc.cli.main import _join_dashed_values, build_parser, main
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.scene import build_scene
 from dexmpc.runtime.closed_loop import ClosedLoop
@@ -134,7 +134,7 @@ def test_ctrl_c_writes_partial_json(tmp_path, monkeypatch, capsys):
     ],
 )
 def test_axis_parsing(argv, axis):
-    args = build_parser().parse_args(_join_axis(["run", "rolling", *argv, "--duration", "2"]))
+    args = build_parser().parse_args(_join_dashed_values(["run", "rolling", *argv, "--duration", "2"]))
     assert args.axis == axis
     assert args.duration == 2.0
 

@@ -13,6 +13,7 @@ import pytest
 from dexmpc.cli.main import main
 from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.runtime.episode import run_task
+from dexmpc.tasks.base import TaskError
 from dexmpc.tasks.catching import GRAVITY, CatchingTask, ThrowDistribution, sample_throw, wilson_interval
 from dexmpc.tasks.flip_metrics import LAND_HEIGHT, LEAVE_HEIGHT, count_flips, flip_metrics
 from dexmpc.tasks.flipping import FlippingArmTask, FlippingTask
@@ -319,6 +320,9 @@ def test_a_task_that_stops_early_reports_the_time_it_ran(monkeypatch):
         (["run", "catching", "--throws", "0"], "--throws"),
         (["run", "flipping", "--target-height", "-0.1"], "--target-height"),
         (["run", "flipping", "--target-height", "nan"], "--target-height"),
+        (["run", "flipping", "--in-hand-point", "-0.02,0"], "--in-hand-point"),
+        (["run", "rolling", "--in-hand-point", "0,nan,0"], "--in-hand-point"),
+        (["run", "catching", "--in-hand-point", "a,b,c"], "--in-hand-point"),
     ],
 )
 def test_run_task_flag_errors(argv, fragment, capsys):
@@ -336,6 +340,35 @@ def test_run_flipping_with_target_height(tmp_path, capsys):
     printed = capsys.readouterr().out
     for key in ("flip_height_m", "flips_per_minute", "drops_per_minute"):
         assert key in printed
+
+
+@pytest.mark.parametrize(
+    ("task", "value", "expected"),
+    [
+        ("flipping", None, [-0.02, 0.0, 0.0]),  # the task's wristward point
+        ("flipping", "-0.01,0,0", [-0.01, 0.0, 0.0]),  # a dashed value after the flag
+        ("rolling", None, [0.0, 0.0, 0.0]),
+        ("catching", "0,0.005,0", [0.0, 0.005, 0.0]),
+    ],
+)
+def test_in_hand_point_flag_sets_the_tasks_target(task, value, expected, tmp_path):
+    out = tmp_path / "out.json"
+    argv = ["run", task, "--duration", "0.05", "--nthread", "1", "--json", str(out)]
+    argv += [] if value is None else ["--in-hand-point", value]
+    argv += ["--throws", "1"] if task == "catching" else []
+    assert main(argv) == 0
+    assert json.loads(out.read_text())["config"]["task_options"]["in_hand_point_m"] == pytest.approx(expected)
+
+
+def test_in_hand_cost_is_zero_at_the_chosen_point_only(scene):
+    point = (0.01, -0.005, 0.0)
+    task = FlippingTask(scene, in_hand_point=point)
+    at_point = task.objective.term_costs(ball_at(scene, point))["in_hand"]
+    at_default = task.objective.term_costs(ball_at(scene, FlippingTask.in_hand_point))["in_hand"]
+    assert at_point == pytest.approx(0.0, abs=1e-9)
+    assert at_default > 0.0
+    with pytest.raises(TaskError, match="in_hand_point must be three finite numbers"):
+        FlippingTask(scene, in_hand_point=(0.0, 0.0))
 
 
 def test_run_catching_defaults_to_its_max_duration(tmp_path, capsys, monkeypatch):

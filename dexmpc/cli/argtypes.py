@@ -55,5 +55,14 @@ def integer(low: int, high: int | None = None) -> Callable[[str], int]:
     return parse
 
 
+def point3(text: str) -> tuple[float, float, float]:
+    """X,Y,Z: three finite floats separated by commas."""
+    parts = text.split(",")
+    values = [_float(part.strip()) for part in parts]
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"must be three finite numbers X,Y,Z (got {text!r})")
+    return (values[0], values[1], values[2])
+
+
 positive_seconds = number(what="number of seconds")
 non_negative_seconds = number(allow_zero=True, what="number of seconds")

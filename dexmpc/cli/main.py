@@ -29,7 +29,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from dexmpc.cli import adapt_cmd, eval_cmd, search_cmd
-from dexmpc.cli.argtypes import fraction, integer, non_negative_seconds, number, positive_seconds
+from dexmpc.cli.argtypes import fraction, integer, non_negative_seconds, number, point3, positive_seconds
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.official import ModelLoadError
 from dexmpc.planners.predictive_sampling import PlannerConfig
@@ -72,8 +72,13 @@ def _ks(text: str) -> list[int]:
     return [parse(p) for p in parts]
 
 
-def _join_axis(argv: Sequence[str]) -> list[str]:
-    """`--axis -y` -> `--axis=-y`: argparse would take `-y` for an option and report a missing value."""
+# flags whose values may start with "-" (an axis -y, a point -0.02,0,0)
+DASHED_VALUE_FLAGS = ("--axis", "--in-hand-point")
+
+
+def _join_dashed_values(argv: Sequence[str]) -> list[str]:
+    """`--axis -y` -> `--axis=-y` (and --in-hand-point): argparse would take `-y` for an option and
+    report a missing value."""
     out: list[str] = []
     i = 0
     while i < len(argv):
@@ -81,8 +86,8 @@ def _join_axis(argv: Sequence[str]) -> list[str]:
         if token == "--":
             out.extend(argv[i:])
             break
-        if token == "--axis" and i + 1 < len(argv) and not argv[i + 1].startswith("--"):
-            out.append(f"--axis={argv[i + 1]}")
+        if token in DASHED_VALUE_FLAGS and i + 1 < len(argv) and not argv[i + 1].startswith("--"):
+            out.append(f"{token}={argv[i + 1]}")
             i += 2
             continue
         out.append(token)
@@ -117,6 +122,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="M",
         type=number(what="height in metres"),
         help="flipping tasks only: target flip height in metres above the palm (default: the task's)",
+    )
+    run.add_argument(
+        "--in-hand-point",
+        metavar="X,Y,Z",
+        type=point3,
+        help="In Hand's target in metres, hand frame, from the palm's optimal point (default: the task's; "
+        "flipping: -0.02,0,0)",
     )
     run.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     run.add_argument("--json", metavar="PATH", help="write the result (metrics, config, timing) as JSON")
@@ -296,18 +308,24 @@ def _status(console: Console, message: str) -> Iterator:
 # --- commands -------------------------------------------------------------------------------
 
 
-RUN_TASK_FLAGS = {"axis": "--axis", "throws": "--throws", "target_height": "--target-height"}
+RUN_TASK_FLAGS = {
+    "axis": "--axis",
+    "throws": "--throws",
+    "target_height": "--target-height",
+    "in_hand_point": "--in-hand-point",
+}
 
 
 def _run_task_options(args: argparse.Namespace) -> dict:
-    """--throws and --target-height as task options; TaskError (one line) for a flag the task
+    """--throws, --target-height and --in-hand-point as task options; TaskError (one line) for a flag the task
     does not take (--axis included, which run_task passes itself)."""
     accepted = accepted_task_options(args.task)  # TaskError for an unknown task
     for option, flag in RUN_TASK_FLAGS.items():
         if getattr(args, option) is not None and option not in accepted:
             users = [name for name in task_names() if option in accepted_task_options(name)]
             raise TaskError(f"{flag} applies only to {' and '.join(users) or 'no task'} (not {args.task!r})")
-    return {o: getattr(args, o) for o in ("throws", "target_height") if getattr(args, o) is not None}
+    taken = ("throws", "target_height", "in_hand_point")
+    return {o: getattr(args, o) for o in taken if getattr(args, o) is not None}
 
 
 # --flag -> PlannerConfig field
@@ -400,7 +418,7 @@ def _cmd_bench_planner(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of `dexmpc`; returns the exit status (0, 2 for user errors, 130 on Ctrl-C)."""
-    argv = _join_axis(sys.argv[1:] if argv is None else list(argv))
+    argv = _join_dashed_values(sys.argv[1:] if argv is None else list(argv))
     try:
         args = build_parser().parse_args(argv)
     except UsageError as exc:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -50,12 +51,13 @@ class Task(ABC):
     flat_pose: ClassVar[np.ndarray] = FLAT_POSE  # Flat Hand's pose
     in_hand_point: ClassVar[np.ndarray] = np.zeros(3)  # In Hand's point, from the palm's optimal point
 
-    def __init__(self, scene: Scene, cost: CostConfig | None = None) -> None:
+    def __init__(
+        self, scene: Scene, cost: CostConfig | None = None, in_hand_point: Sequence[float] | None = None
+    ) -> None:
         self.scene = scene
         self.cost = cost or self.default_cost
-        self.targets = Targets(
-            hold_pose=HOLD_POSE.copy(), flat_pose=self.flat_pose.copy(), in_hand_point=self.in_hand_point.copy()
-        )
+        point = self.in_hand_point if in_hand_point is None else _point(in_hand_point, "in_hand_point")
+        self.targets = Targets(hold_pose=HOLD_POSE.copy(), flat_pose=self.flat_pose.copy(), in_hand_point=point.copy())
         self.objective = Objective(scene, self.cost, self.targets)
 
     @classmethod
@@ -99,5 +101,16 @@ class Task(ABC):
         """The task's metrics from a finished episode."""
 
     def describe(self) -> dict:
-        """Task options for the JSON config block."""
-        return {}
+        """Task options for the JSON config block (a task adds its own to these)."""
+        return {"in_hand_point_m": self.targets.in_hand_point.tolist()}
+
+
+def _point(value: Sequence[float], what: str) -> np.ndarray:
+    """Three finite metres (a hand-frame offset); TaskError in one line otherwise."""
+    try:
+        point = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise TaskError(f"{what} must be three numbers in metres (got {value!r})") from None
+    if point.shape != (3,) or not np.all(np.isfinite(point)):
+        raise TaskError(f"{what} must be three finite numbers in metres (got {value!r})")
+    return point

@@ -10,6 +10,7 @@ hardware (24 of 36 throws, 67 %).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import mujoco
@@ -82,8 +83,14 @@ class CatchingTask(Task):
     handles_drops = False  # a missed throw ends that throw; the task launches the next
     drop_distance = None
 
-    def __init__(self, scene: Scene, cost: CostConfig | None = None, throws: int = 100) -> None:
-        super().__init__(scene, cost)
+    def __init__(
+        self,
+        scene: Scene,
+        cost: CostConfig | None = None,
+        throws: int = 100,
+        in_hand_point: Sequence[float] | None = None,
+    ) -> None:
+        super().__init__(scene, cost, in_hand_point)
         if not isinstance(throws, int) or throws < 1:
             raise TaskError(f"throws must be a positive integer (got {throws!r})")
         self.throws = throws
@@ -180,6 +187,7 @@ class CatchingTask(Task):
 
     def describe(self) -> dict:
         return {
+            **super().describe(),
             "throws": self.throws,
             "hold_time_s": HOLD_TIME,
             "distribution": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.distribution).items()},

@@ -6,6 +6,7 @@ actuated) with a target band of 8-12 cm.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import ClassVar
 
 import numpy as np
@@ -81,8 +82,14 @@ class FlippingTask(Task):
     flat_pose: ClassVar[np.ndarray] = TRAY_POSE
     in_hand_point: ClassVar[np.ndarray] = FLIP_IN_HAND_POINT
 
-    def __init__(self, scene: Scene, cost: CostConfig | None = None, target_height: float | None = None) -> None:
-        super().__init__(scene, cost)
+    def __init__(
+        self,
+        scene: Scene,
+        cost: CostConfig | None = None,
+        target_height: float | None = None,
+        in_hand_point: Sequence[float] | None = None,
+    ) -> None:
+        super().__init__(scene, cost, in_hand_point)
         self.target_height = float(self.default_target_height if target_height is None else target_height)
         self.targets.height = self.target_height
 
@@ -92,7 +99,7 @@ class FlippingTask(Task):
         return flip_metrics(np.asarray(log.times), heights, log.drop_times, duration)
 
     def describe(self) -> dict:
-        return {"target_height_m": self.target_height}
+        return {**super().describe(), "target_height_m": self.target_height}
 
 
 # The four fingers' actuators (MCP and PIP of index to pinky): the arm's flick draws them together.

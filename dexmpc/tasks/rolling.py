@@ -6,6 +6,7 @@ about the axis (as the paper does on hardware), so the planner always chases a r
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -95,9 +96,15 @@ class RollingTask(Task):
     planner_defaults = PlannerConfig(order=0, num_knots=5, num_samples=10, horizon=25, sigma=0.1)
     default_cost = CostConfig(weights=TUNED_WEIGHTS, norms={"in_hand": NormChoice(name="quadratic")})
 
-    def __init__(self, scene: Scene, cost: CostConfig | None = None, axis: str = "-y") -> None:
+    def __init__(
+        self,
+        scene: Scene,
+        cost: CostConfig | None = None,
+        axis: str = "-y",
+        in_hand_point: Sequence[float] | None = None,
+    ) -> None:
         default_cost, self.planner_defaults = self.defaults_for(axis=axis)
-        super().__init__(scene, cost or default_cost)
+        super().__init__(scene, cost or default_cost, in_hand_point)
         self.axis_name = parse_axis(axis)
         self.axis = AXES[self.axis_name]
         self._lead = axis_angle_quat(self.axis, LEAD_ANGLE)
@@ -126,4 +133,9 @@ class RollingTask(Task):
         }
 
     def describe(self) -> dict:
-        return {"axis": self.axis_name, "desired_speed_rad_s": DESIRED_SPEED, "lead_angle_deg": 60.0}
+        return {
+            **super().describe(),
+            "axis": self.axis_name,
+            "desired_speed_rad_s": DESIRED_SPEED,
+            "lead_angle_deg": 60.0,
+        }
