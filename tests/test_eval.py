@@ -72,7 +72,7 @@ def test_eval_writes_results_markdown_and_plots(tmp_path, capsys):
         iterations = entry["config"]["planner"]["iterations"]
         assert entry["timing"]["planner_iterations"] == 9 * iterations
     assert results["rolling_-x"]["config"]["planner"]["iterations"] == 4  # rolling's per-axis defaults
-    # flipping's defaults (shared noise, 2 iterations, 0.5-s horizon) are what the eval planned with
+    # flipping's defaults (shared noise, 3 iterations, 0.5-s horizon) are what the eval planned with
     assert results["flipping"]["config"]["planner"] == FlippingTask.planner_defaults.model_dump()
     assert results["rolling_-z"]["config"]["task_options"]["axis"] == "-z"
     assert "rotational_velocity_rad_s" in results["rolling_+x"]["metrics"]
