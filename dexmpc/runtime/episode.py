@@ -188,6 +188,7 @@ def run_task(
       spent rendering are ``result["timing"]["render_s"]``.
     video_fps: frames per second rendered (video and kept frames); a divisor of the 30 Hz control rate.
     planner: PlannerConfig fields that override the task's planner defaults (e.g. {"sigma": 0.2}).
+        shared_noise_actuators may name actuators ("index_mcp,index_pip", a list, or "all").
 
     ``result`` = {"task", "metrics", "config": {"task", "task_options", "planner", "cost", "scene",
     "seed", "duration_s", "mode"}, "timing": {"wall_time_s", "realtime_factor", "median_plan_ms",
