@@ -324,8 +324,7 @@ def _run_task_options(args: argparse.Namespace) -> dict:
         if getattr(args, option) is not None and option not in accepted:
             users = [name for name in task_names() if option in accepted_task_options(name)]
             raise TaskError(f"{flag} applies only to {' and '.join(users) or 'no task'} (not {args.task!r})")
-    taken = ("throws", "target_height", "in_hand_point")
-    return {o: getattr(args, o) for o in taken if getattr(args, o) is not None}
+    return {o: getattr(args, o) for o in RUN_TASK_FLAGS if o != "axis" and getattr(args, o) is not None}
 
 
 # --flag -> PlannerConfig field

@@ -69,12 +69,12 @@ class FlippingTask(Task):
     # together, which independent samples almost never do), sigma 0.6 (a full flick in one draw),
     # a 0.5-s horizon (sees a whole flight and the landing; 0.25 s throws the ball off the
     # fingertips), K = 20 (with K = 10, In Hand x 2000 and Height 600, seeds 1-2 at 60 s: 10.6 cm,
-    # 48 flips/min, 6 drops/min; K = 20: 12.5, 57.5, 4). A 0.5-s
-    # horizon with Height 900 only hops the ball; with Height 2000 and an 18-cm target it drops
-    # about half as often as the 0.4-s one (seeds 1-4, 60-120 s, means: 1.5 drops/min against 2.75,
-    # 57.5 flips/min against 53, 10.75 cm against 10.8). 3 iterations per control step, not 2:
-    # seed 1 over 600 s 11.2 cm, 60.4 flips/min, 0.6 drops/min against 10.2, 57.5, 1.8 (seeds 1-4
-    # at 120 s: 1.1 drops/min against 1.25), for 1.4x the planning time. See the README.
+    # 48 flips/min, 6 drops/min; K = 20: 12.5, 57.5, 4). A 0.5-s horizon with Height 900 only hops
+    # the ball; with Height 2000 and an 18-cm target it drops about half as often as the 0.4-s one
+    # (seeds 1-4, 60-120 s, means: 1.5 drops/min against 2.75, 57.5 flips/min against 53, 10.75 cm
+    # against 10.8). 3 iterations per control step, not 2: seed 1 over 600 s 11.2 cm, 60.4
+    # flips/min, 0.6 drops/min against 10.2, 57.5, 1.8 (seeds 1-4 at 120 s: 1.1 drops/min against
+    # 1.25), for about 1.5x the planning time. See the README.
     planner_defaults = PlannerConfig(
         order=0, num_knots=5, num_samples=20, horizon=50, sigma=0.6, iterations=3, noise_correlation=0.9
     )
