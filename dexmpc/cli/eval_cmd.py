@@ -4,7 +4,9 @@
                 [--out DIR] [--workers N] [--weights TASK=FILE ...] [--throws 100]
 
 Outputs in --out (see dexmpc.runtime.evaluate): results.json, eval.json, results.md and PNG plots.
-Ctrl-C stops the running episodes, writes the finished ones' results and exits with 130.
+Ctrl-C stops the running episodes, writes the finished ones' results and exits with 130. Any
+failed episode: the others' results are still written, each failure is listed on one line and the
+exit status is 1.
 """
 
 from __future__ import annotations
@@ -16,9 +18,10 @@ import sys
 from rich.console import Console
 from rich.table import Table
 
-from dexmpc.cli.argtypes import integer, positive_seconds
+from dexmpc.cli.argtypes import duration_seconds, integer, seed
 
 PROG = "dexmpc"
+EXIT_FAILED = 1
 EXIT_INTERRUPTED = 130
 DEFAULT_OUT = os.path.join("runs", "eval")
 
@@ -46,11 +49,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     parser.add_argument(
         "--duration",
         metavar="S",
-        type=positive_seconds,
+        type=duration_seconds,
         help=f"simulated seconds per episode (default: {DEFAULT_EVAL_DURATION_S:g}; "
         "catching: until all throws are done)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="random seed of every episode (default: 0)")
+    parser.add_argument("--seed", type=seed, default=0, help="random seed of every episode (default: 0)")
     parser.add_argument("--out", metavar="DIR", default=DEFAULT_OUT, help=f"output folder (default: {DEFAULT_OUT})")
     parser.add_argument(
         "--workers", metavar="N", type=integer(1), help="episodes at a time, one process each (default: CPU count)"
@@ -67,7 +70,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     return parser
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, episode_fn=None) -> int:
+    """The command; episode_fn: a stand-in for `run_episode` (see `run_episodes`)."""
+    from dexmpc.runtime.episode import interrupts_held
     from dexmpc.runtime.evaluate import (
         duration_text,
         machine_info,
@@ -113,8 +118,9 @@ def run(args: argparse.Namespace) -> int:
             )
         print(f"{PROG}: [{finished}/{total}] {name} {what}", file=sys.stderr, flush=True)
 
-    outcome = run_episodes(specs, workers=workers, on_done=on_done)
-    paths = write_outputs(out, outcome, settings, machine)
+    outcome = run_episodes(specs, workers=workers, on_done=on_done, episode_fn=episode_fn)
+    with interrupts_held():  # a second Ctrl-C must not cut the result files short
+        paths = write_outputs(out, outcome, settings, machine)
     if outcome.interrupted:
         done = len(outcome.results)
         print(
@@ -123,7 +129,10 @@ def run(args: argparse.Namespace) -> int:
         )
         return EXIT_INTERRUPTED
     _print_summary(outcome, paths, Console())
-    return 0
+    failed = outcome.failed()
+    for name in failed:
+        print(f"{PROG}: error: episode {name} failed: {outcome.results[name]['error']}", file=sys.stderr)
+    return EXIT_FAILED if failed else 0
 
 
 def _print_summary(outcome, paths: dict, console: Console) -> None:

@@ -7,8 +7,10 @@
                 [--workers N] [--weights TASK=FILE ...] [--throws 100]
     dexmpc bench planner [--json out.json] [--ks 10,32,64] [--horizon 25] [--iterations 60]
 
-User errors print one line ``dexmpc: error: ...`` to stderr and exit with 2; Ctrl-C exits with 130
-after writing the JSON of the part that ran (when --json was given).
+Exit codes: 0 ok; 1 a run that failed (the plant's simulation kept diverging, an eval episode
+failed, the video could not be written); 2 bad input (one line ``dexmpc: error: ...`` on stderr,
+before anything runs); 130 Ctrl-C and 143 SIGTERM, after writing the JSON of the part that ran
+(when --json was given).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import argparse
+import signal
 import sys
 import warnings
 from collections.abc import Iterator, Sequence
@@ -29,18 +32,29 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from dexmpc.cli import adapt_cmd, eval_cmd, search_cmd
-from dexmpc.cli.argtypes import fraction, integer, non_negative_seconds, number, point3, positive_seconds
+from dexmpc.cli.argtypes import (
+    duration_seconds,
+    fraction,
+    integer,
+    non_negative_seconds,
+    number,
+    point3,
+    seed,
+)
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.official import ModelLoadError
 from dexmpc.planners.predictive_sampling import PlannerConfig
-from dexmpc.runtime.episode import EpisodeInterrupted, check_output_path, run_task, write_json
+from dexmpc.runtime.closed_loop import PlantDiverged
+from dexmpc.runtime.episode import EpisodeInterrupted, check_output_path, interrupts_held, run_task, write_json
 from dexmpc.tasks.base import TaskError
 from dexmpc.tasks.registry import task_names
 from dexmpc.tasks.registry import task_options as accepted_task_options
 
 PROG = "dexmpc"
+EXIT_FAILED = 1
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143  # 128 + SIGTERM
 
 K_LIMITS = (
     PlannerConfig.model_fields["num_samples"].metadata[0].ge,
@@ -113,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--axis", help="rolling only: axis in the hand frame, +x -x +y -y +z -z (default: the task's, -y)")
     run.add_argument(
         "--duration",
-        type=positive_seconds,
+        type=duration_seconds,
         help="simulated seconds (default: 120; catching: until all throws are done)",
     )
     run.add_argument("--throws", metavar="N", type=integer(1), help="catching only: number of throws (default: 100)")
@@ -130,7 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="In Hand's target in metres, hand frame, from the palm's optimal point (default: the task's; "
         "flipping: -0.02,0,0)",
     )
-    run.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    run.add_argument("--seed", type=seed, default=0, help="random seed (default: 0)")
     run.add_argument("--json", metavar="PATH", help="write the result (metrics, config, timing) as JSON")
     run.add_argument("--video", metavar="PATH", help="record an MP4 of the side camera (30 fps)")
     run.add_argument("--viewer", action="store_true", help="show the run in the MuJoCo viewer (needs a display)")
@@ -383,15 +397,20 @@ def _cmd_run(args: argparse.Namespace) -> int:
             result, interrupted = stop.result, True
     if interrupted:
         if args.json:
-            write_json(args.json, result)
+            with interrupts_held():
+                write_json(args.json, result)
         where = f"; partial result in {args.json}" if args.json else ""
         print(f"{PROG}: interrupted at {result['simulated_s']:.2f} s simulated{where}", file=sys.stderr)
         return EXIT_INTERRUPTED
     _print_run(result, Console())
     if args.json:
-        write_json(args.json, result)
+        with interrupts_held():
+            write_json(args.json, result)
     if result.get("video"):
         print(f"video: {result['video']}")
+    if result.get("video_error"):  # the result above is complete; only the video is missing
+        _error(result["video_error"])
+        return EXIT_FAILED
     return 0
 
 
@@ -415,8 +434,30 @@ def _cmd_bench_planner(args: argparse.Namespace) -> int:
     return 0
 
 
+@contextmanager
+def _sigterm_as_interrupt() -> Iterator[list[bool]]:
+    """SIGTERM raises KeyboardInterrupt in the main thread, so a `kill` stops a run as Ctrl-C does
+    (partial results written); yields a flag list, [True] once SIGTERM came."""
+    terminated: list[bool] = []
+
+    def terminate(_signum: int, _frame: object) -> None:
+        terminated.append(True)
+        raise KeyboardInterrupt
+
+    try:
+        previous = signal.signal(signal.SIGTERM, terminate)
+    except ValueError:  # not the main thread: leave signals alone
+        yield terminated
+        return
+    try:
+        yield terminated
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of `dexmpc`; returns the exit status (0, 2 for user errors, 130 on Ctrl-C)."""
+    """Entry point of `dexmpc`; returns the exit status (0 ok, 1 a failed run, 2 bad input,
+    130 on Ctrl-C, 143 on SIGTERM)."""
     argv = _join_dashed_values(sys.argv[1:] if argv is None else list(argv))
     try:
         args = build_parser().parse_args(argv)
@@ -425,12 +466,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     except SystemExit as exc:  # --help
         return exc.code if isinstance(exc.code, int) else 0
+    with _sigterm_as_interrupt() as terminated:
+        status = _dispatch(args)
+    return EXIT_TERMINATED if terminated and status == EXIT_INTERRUPTED else status
+
+
+def _dispatch(args: argparse.Namespace) -> int:
     try:
         with _one_line_warnings():
             return args.func(args)
     except (ConfigError, TaskError, ModelLoadError) as exc:
         _error(exc)
         return EXIT_USAGE
+    except PlantDiverged as exc:
+        _error(exc)
+        return EXIT_FAILED
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -18,7 +18,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from dexmpc.cli.argtypes import integer, non_negative_seconds, positive_seconds
+from dexmpc.cli.argtypes import duration_seconds, integer, non_negative_seconds, seed
 
 PROG = "dexmpc"
 EXIT_INTERRUPTED = 130
@@ -65,7 +65,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     search.add_argument(
         "--duration",
         metavar="S",
-        type=positive_seconds,
+        type=duration_seconds,
         default=60.0,
         help="simulated seconds per evaluation (default: 60)",
     )
@@ -108,7 +108,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         help="a task option, repeatable (e.g. --task-option throws=20 for catching)",
     )
     search.add_argument("--retry-failed", action="store_true", help="on resume, run failed evaluations again")
-    search.add_argument("--sampler-seed", metavar="N", type=int, default=0, help="seed of the sampler (default: 0)")
+    search.add_argument("--sampler-seed", metavar="N", type=seed, default=0, help="seed of the sampler (default: 0)")
     search.set_defaults(func=run)
     return search
 

@@ -47,6 +47,9 @@ def signed_quadratic(r: np.ndarray, p: float = 0.0) -> np.ndarray:
     return np.sum(r * np.abs(r), axis=-1)
 
 
+# norms that divide by their scale p: p must be > 0
+NORMS_NEEDING_POSITIVE_PARAM: frozenset[str] = frozenset({"pseudo_huber", "quartic"})
+
 NORMS: dict[str, Norm] = {
     "quadratic": quadratic,
     "l2": l2,

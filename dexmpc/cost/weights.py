@@ -13,9 +13,9 @@ import tomllib
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 
-from dexmpc.cost.norms import NORMS
+from dexmpc.cost.norms import NORMS, NORMS_NEEDING_POSITIVE_PARAM
 
 
 class ConfigError(ValueError):
@@ -35,8 +35,15 @@ def _non_negative(v: float) -> float:
     return v
 
 
-Finite = Annotated[float, AfterValidator(_finite)]
-NonNegative = Annotated[float, AfterValidator(_non_negative)]
+def _not_bool(v: object) -> object:
+    # pydantic would read `true` as 1.0: a weight is a number, never a switch
+    if isinstance(v, bool):
+        raise ValueError("must be a number, not true/false")
+    return v
+
+
+Finite = Annotated[float, BeforeValidator(_not_bool), AfterValidator(_finite)]
+NonNegative = Annotated[float, BeforeValidator(_not_bool), AfterValidator(_non_negative)]
 
 TERM_NAMES: tuple[str, ...] = (
     "in_hand",
@@ -74,6 +81,8 @@ class NormChoice(BaseModel):
     def model_post_init(self, _context: object) -> None:
         if self.name not in NORMS:
             raise ValueError(f"unknown norm {self.name!r}; choose from {', '.join(NORMS)}")
+        if self.name in NORMS_NEEDING_POSITIVE_PARAM and self.param <= 0:
+            raise ValueError(f"norm {self.name!r} needs a scale param > 0 (got {self.param:g})")
 
 
 class CostConfig(BaseModel):
@@ -126,7 +135,7 @@ def read_toml(path: str | Path, what: str) -> dict:
     """A TOML file's table; ConfigError with a one-line message naming `what` the file is for."""
     path = Path(path)
     try:
-        return tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text(encoding="utf-8-sig"))  # a BOM (Windows editors) is dropped
     except FileNotFoundError:
         raise ConfigError(f"{what} file not found: {path}") from None
     except OSError as exc:

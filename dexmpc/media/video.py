@@ -36,12 +36,16 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402, RUF100
 
 __all__ = [
+    "VIDEO_SUFFIXES",
     "VideoRecorder",
     "encode_jpeg",
     "encode_png",
     "ensure_headless_gl",
     "sample_frames",
 ]
+
+# file names the H.264 writer below can produce (ffmpeg picks the container from the extension)
+VIDEO_SUFFIXES = (".mp4", ".mov", ".mkv")
 
 # Without these, EGL/llvmpipe offscreen rendering is several times slower.
 _SHADOW_SIZE = 1024
@@ -86,6 +90,11 @@ class VideoRecorder:
     ``path=None`` nothing is written (frames are only kept, see ``keep_frames``).
     If no OpenGL context can be created, the recorder warns once and becomes a
     no-op (``available`` is False).
+
+    The video is written to a temporary name beside ``path`` and renamed to it by
+    :meth:`close`, so a failed or interrupted run leaves no broken file; if writing
+    fails, the recorder stops writing, removes the temporary file and keeps the
+    reason in ``error`` (one line); the run goes on.
     """
 
     def __init__(
@@ -99,7 +108,11 @@ class VideoRecorder:
         camera: str | int | None = None,
         keep_frames: int = 0,
     ) -> None:
-        self.path: Path | None = Path(path) if path is not None else None
+        self.path: Path | None = Path(path).expanduser() if path is not None else None
+        self.error: str | None = None
+        self._partial = (
+            self.path.with_name(f".{self.path.stem}.{os.getpid()}.partial{self.path.suffix}") if self.path else None
+        )
         self.width = width
         self.height = height
         self.fps = fps
@@ -147,27 +160,54 @@ class VideoRecorder:
             self._write(frame)
 
     def _write(self, frame: np.ndarray) -> None:
-        if self._writer is None:
-            assert self.path is not None
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._writer = imageio.get_writer(
-                self.path,
-                format="FFMPEG",
-                fps=self.fps,
-                codec="libx264",
-                pixelformat="yuv420p",
-                macro_block_size=2,
-                ffmpeg_log_level="error",
-            )
-        self._writer.append_data(frame)
+        try:
+            if self._writer is None:
+                assert self._partial is not None
+                self._partial.parent.mkdir(parents=True, exist_ok=True)
+                self._writer = imageio.get_writer(
+                    self._partial,
+                    format="FFMPEG",
+                    fps=self.fps,
+                    codec="libx264",
+                    pixelformat="yuv420p",
+                    macro_block_size=2,
+                    ffmpeg_log_level="error",
+                )
+            self._writer.append_data(frame)
+        except Exception as exc:  # a video that cannot be written must not end the run
+            self._fail(exc)
+
+    def _fail(self, exc: BaseException) -> None:
+        self.error = f"cannot write video {self.path}: {' '.join(str(exc).split()) or type(exc).__name__}"[:300]
+        self.path = None
+        self._discard()
+
+    def _discard(self) -> None:
+        writer, self._writer = self._writer, None
+        if writer is not None:
+            try:
+                writer.close()
+            except Exception:  # the file is removed anyway
+                pass
+        if self._partial is not None:
+            self._partial.unlink(missing_ok=True)
 
     def close(self) -> Path | None:
-        """Finish the MP4, free GL; return its path (None if nothing was written)."""
+        """Finish the video (rename it from its temporary name), free GL; return its path (None if
+        nothing was written; see ``error``)."""
         written = None
         if self._writer is not None:
-            self._writer.close()
-            self._writer = None
-            written = self.path
+            writer, self._writer = self._writer, None
+            try:
+                writer.close()
+                assert self._partial is not None and self.path is not None
+                os.replace(self._partial, self.path)
+                written = self.path
+            except Exception as exc:
+                self._fail(exc)
+            except BaseException:  # a second Ctrl-C while finishing: no half-written file
+                self._discard()
+                raise
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None

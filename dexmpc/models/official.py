@@ -76,16 +76,32 @@ def official_hand_spec(path: str | Path) -> HandSpec:
     except Exception as exc:  # mujoco raises ValueError with the parser's message
         raise ModelLoadError(f"cannot parse {path}: {str(exc).splitlines()[0]}") from exc
     official.meshdir = str(path.parent)
+    _check_hand(official, path)
     for old, new in OFFICIAL_ACTUATORS.items():
         official.actuator(old).name = new
     order = [a.name for a in official.actuators]
     if order != list(ACTUATOR_NAMES):
-        raise ModelLoadError(f"unexpected actuators in {path}: {order}")
+        expected = ", ".join(ACTUATOR_NAMES)
+        raise ModelLoadError(f"unexpected actuators in {path}: {', '.join(order)} (expected {expected})")
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, OFFICIAL_TO_HAND.flatten())
     official.body("root").quat = quat
     palm = np.array([*PALM_CENTER_XY, _palm_height(official)])
     return HandSpec(official, "root", OFFICIAL_TO_HAND.copy(), palm)
+
+
+def _check_hand(spec: mujoco.MjSpec, path: Path) -> None:
+    """ModelLoadError (one line) when the MJCF is not the P0 hand: its "root" body or any of the
+    official actuator names missing."""
+    if spec.body("root") is None:
+        raise ModelLoadError(f"{path} is not the Faive P0 hand: it has no body named 'root'")
+    names = {a.name for a in spec.actuators}
+    missing = [name for name in OFFICIAL_ACTUATORS if name not in names]
+    if missing:
+        have = f"{len(names)} actuator(s)" if names else "no actuators"
+        raise ModelLoadError(
+            f"{path} is not the Faive P0 hand: it has {have}, missing {', '.join(missing)}"
+        )
 
 
 def _palm_height(spec: mujoco.MjSpec) -> float:

@@ -20,8 +20,20 @@ from dexmpc.planners.rollout_backend import RolloutBackend, get_state
 from dexmpc.tasks.base import EpisodeLog, Task
 
 CONTROL_HZ = 30.0
+# an episode whose plant diverges more often than this ends with PlantDiverged
+MAX_PLANT_DIVERGENCES = 3
+# MuJoCo's warnings that it raises (and auto-resets the simulation on) when the plant blows up
+DIVERGENCE_WARNINGS = (
+    mujoco.mjtWarning.mjWARN_BADQACC,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+)
 
 StepCallback = Callable[[mujoco.MjData, float], None]
+
+
+class PlantDiverged(RuntimeError):
+    """The plant's simulation went unstable again and again; the message is one line."""
 
 
 @dataclass
@@ -53,19 +65,63 @@ class ClosedLoop:
         self.rng = np.random.default_rng(seed + 1)
         self.plant = mujoco.MjData(self.plant_model)
         self.log = EpisodeLog()
+        self.plant_divergences = 0
+        self._planner_lock = threading.Lock()  # real-time mode: the planner thread shares the planner
 
     def close(self) -> None:
         self.backend.close()
 
     def reset(self) -> None:
-        self.scene.reset(self.plant, self.rng)
-        ctrl = self.task.initial_ctrl()
-        self.scene.set_hand_pose(self.plant, ctrl)  # start with the hand already in its pose
-        mujoco.mj_forward(self.plant_model, self.plant)
+        ctrl = self._pose_plant()
         self.task.on_reset(self.plant, self.rng)
         mujoco.mj_forward(self.plant_model, self.plant)
         self.planner.reset(ctrl, self.plant.time)
         self.log = EpisodeLog()
+        self.plant_divergences = 0
+
+    def _pose_plant(self, time: float = 0.0) -> np.ndarray:
+        """The plant at rest at `time`, the ball in the palm and the hand in its initial pose
+        (returned as controls)."""
+        self.scene.reset(self.plant, self.rng)
+        ctrl = self.task.initial_ctrl()
+        self.scene.set_hand_pose(self.plant, ctrl)  # start with the hand already in its pose
+        self.plant.time = time
+        mujoco.mj_forward(self.plant_model, self.plant)
+        return ctrl
+
+    def _diverged(self, time_before: float) -> bool:
+        """MuJoCo flagged bad accelerations/velocities/positions (it then resets the simulation,
+        time included), time went back, or the state is no longer finite."""
+        warning = self.plant.warning
+        if self.plant.time <= time_before or any(warning[w].number for w in DIVERGENCE_WARNINGS):
+            return True
+        return not (np.isfinite(self.plant.qpos).all() and np.isfinite(self.plant.qvel).all())
+
+    def _recover(self, t_next: float) -> None:
+        """Count a divergence and restart the plant at rest at `t_next` (the planner too);
+        PlantDiverged once it has happened more than MAX_PLANT_DIVERGENCES times."""
+        self.plant_divergences += 1
+        if self.plant_divergences > MAX_PLANT_DIVERGENCES:
+            raise PlantDiverged(
+                f"the plant's simulation went unstable {self.plant_divergences} times by t = {t_next:.2f} s "
+                "(MuJoCo: NaN or huge accelerations); the model is not stable at its timestep, "
+                "check its gains, masses and timestep"
+            )
+        for w in DIVERGENCE_WARNINGS:
+            self.plant.warning[w].number = 0
+        ctrl = self._pose_plant(t_next)
+        with self._planner_lock:
+            self.planner.reset(ctrl, self.plant.time)
+
+    def _step_plant(self, t_next: float) -> None:
+        """Step the plant up to simulated time `t_next`: always gets there, even when the
+        simulation diverges on the way (see `_recover`)."""
+        while self.plant.time < t_next - 1e-9:
+            time_before = self.plant.time
+            mujoco.mj_step(self.plant_model, self.plant)
+            if self._diverged(time_before):
+                self._recover(t_next)
+                return
 
     def _handle_drop(self) -> bool:
         if self.task.handles_drops and self.task.is_dropped(self.plant.sensordata):
@@ -86,6 +142,13 @@ class ClosedLoop:
         self.log.times.append(float(self.plant.time))
         self.log.sensordata.append(self.plant.sensordata.copy())
         self.log.term_costs.append(breakdown or {})
+
+    def episode_metrics(self, duration: float) -> dict[str, float]:
+        """The task's metrics of the episode so far, with ``plant_divergences`` when there were any."""
+        metrics = self.task.metrics(self.log, duration)
+        if self.plant_divergences:
+            metrics["plant_divergences"] = self.plant_divergences
+        return metrics
 
     @property
     def lockstep_iterations(self) -> int:
@@ -117,21 +180,20 @@ class ClosedLoop:
             self._record(breakdown)
             self.plant.ctrl[:] = self.planner.action(self.plant.time)
             t_next = (k + 1) * period
-            while self.plant.time < t_next - 1e-9:
-                mujoco.mj_step(self.plant_model, self.plant)
+            self._step_plant(t_next)
             if on_step is not None:
                 on_step(self.plant, self.plant.time)
             if self._after_step() == "stop":
                 duration = float(self.plant.time)  # the task ended the episode early
                 break
         wall = wallclock.perf_counter() - start
-        metrics = self.task.metrics(self.log, duration)
+        metrics = self.episode_metrics(duration)
         return EpisodeResult(metrics, self.log, wall, self.lockstep_iterations, plan_times)
 
     def run_realtime(self, duration: float, on_step: StepCallback | None = None) -> EpisodeResult:
         """The planner iterates continuously in a thread; the plant follows the wall clock."""
         self.reset()
-        lock = threading.Lock()
+        lock = self._planner_lock
         stop = threading.Event()
         shared = {
             "state": get_state(self.plant_model, self.plant),
@@ -166,8 +228,7 @@ class ClosedLoop:
                 with lock:
                     self.plant.ctrl[:] = self.planner.action(self.plant.time)
                 self._record(breakdowns[0])
-                while self.plant.time < t_next - 1e-9:
-                    mujoco.mj_step(self.plant_model, self.plant)
+                self._step_plant(t_next)
                 with lock:
                     shared["state"] = get_state(self.plant_model, self.plant)
                     shared["time"] = self.plant.time
@@ -186,5 +247,5 @@ class ClosedLoop:
             stop.set()
             thread.join()
         wall = wallclock.perf_counter() - start
-        metrics = self.task.metrics(self.log, duration)
+        metrics = self.episode_metrics(duration)
         return EpisodeResult(metrics, self.log, wall, iterations[0], plan_times)

@@ -11,10 +11,14 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import sys
+import tempfile
+import threading
 import time as wallclock
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
 from typing import Any
@@ -31,6 +35,7 @@ from dexmpc.tasks.base import EpisodeLog
 from dexmpc.tasks.registry import get_task_class, make_task
 
 DEFAULT_DURATION_S = 120.0  # simulated seconds when neither the caller nor the task says
+MAX_DURATION_S = 24 * 3600.0  # simulated seconds; longer is a typo, not an experiment
 
 # on_progress(simulated seconds so far, total simulated seconds)
 ProgressCallback = Callable[[float, float], None]
@@ -67,25 +72,69 @@ def to_jsonable(obj: Any) -> Any:
     return obj
 
 
-def write_json(path: str | Path, data: dict) -> Path:
-    """Write `data` (made JSON-safe) to `path`, indented; ConfigError if it cannot be written."""
-    path = Path(path)
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write `text` to `path` (``~`` expanded) through a temporary file in the same folder renamed
+    over it, so a reader never sees half a file; ConfigError (one line) if it cannot be written."""
+    path = Path(path).expanduser()
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        path.write_text(json.dumps(to_jsonable(data), indent=2, allow_nan=False) + "\n")
+        tmp.write_text(text)
+        os.replace(tmp, path)
     except OSError as exc:
+        tmp.unlink(missing_ok=True)
         raise ConfigError(f"cannot write {path}: {exc.strerror or exc}") from None
+    except BaseException:  # Ctrl-C half-way: no temporary file left behind
+        tmp.unlink(missing_ok=True)
+        raise
     return path
 
 
-def check_output_path(path: str | Path | None, what: str) -> None:
-    """Fail before a long run, not after it, when an output's folder does not exist."""
+def write_json(path: str | Path, data: dict) -> Path:
+    """Write `data` (made JSON-safe) to `path`, indented and atomically; ConfigError if it cannot be."""
+    return write_text_atomic(path, json.dumps(to_jsonable(data), indent=2, allow_nan=False) + "\n")
+
+
+def check_output_path(path: str | Path | None, what: str, suffixes: tuple[str, ...] = ()) -> None:
+    """Fail before a long run, not after it, when an output cannot be written: its folder missing
+    or not writable (a temporary file is tried there), the path a folder, or (with `suffixes`)
+    a name without one of those extensions. ConfigError with a one-line message."""
     if path is None:
         return
-    parent = Path(path).expanduser().resolve().parent
+    target = Path(path).expanduser()
+    if suffixes and target.suffix.lower() not in suffixes:
+        raise ConfigError(f"cannot write {what} {path}: the name must end in {' or '.join(suffixes)}")
+    if target.is_dir():
+        raise ConfigError(f"cannot write {what} {path}: it is a folder")
+    parent = target.resolve().parent
     if not parent.is_dir():
         raise ConfigError(f"cannot write {what} {path}: folder {parent} does not exist")
-    if Path(path).is_dir():
-        raise ConfigError(f"cannot write {what} {path}: it is a folder")
+    try:
+        fd, probe = tempfile.mkstemp(dir=parent, prefix=".dexmpc-write-check-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ConfigError(f"cannot write {what} {path}: folder {parent} is not writable ({exc.strerror})") from None
+    if target.exists() and not os.access(target, os.W_OK):
+        raise ConfigError(f"cannot write {what} {path}: the file is not writable")
+
+
+@contextmanager
+def interrupts_held() -> Iterator[list[int]]:
+    """Hold Ctrl-C and SIGTERM while result files are being finished, so a second Ctrl-C cannot
+    leave a half-written file; yields the signals that came meanwhile (the caller is stopping
+    anyway, or its result is complete). Only the main thread can; elsewhere nothing is held."""
+    held: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield held
+        return
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    for sig in previous:
+        signal.signal(sig, lambda signum, _frame: held.append(signum))
+    try:
+        yield held
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def scene_config(scene: Scene) -> dict:
@@ -192,17 +241,24 @@ def run_task(
 
     ``result`` = {"task", "metrics", "config": {"task", "task_options", "planner", "cost", "scene",
     "seed", "duration_s", "mode"}, "timing": {"wall_time_s", "realtime_factor", "median_plan_ms",
-    "planner_iterations"}, "video", "interrupted", "simulated_s"}, JSON-serialisable.
+    "planner_iterations"}, "video", "interrupted", "simulated_s"}, JSON-serialisable; plus
+    "video_error" (one line) when the video could not be written.
 
-    Raises TaskError, ConfigError or ModelLoadError (one-line messages) for bad inputs and
-    EpisodeInterrupted on Ctrl-C.
+    Raises TaskError, ConfigError or ModelLoadError (one-line messages) for bad inputs,
+    PlantDiverged when the plant's simulation keeps going unstable and EpisodeInterrupted on
+    Ctrl-C (or SIGTERM, see the CLI).
     """
     cls = get_task_class(task_name)  # bad names fail before anything is built
     if duration is not None and (not isinstance(duration, int | float) or not math.isfinite(duration) or duration <= 0):
         raise ConfigError(f"duration must be a positive, finite number of seconds (got {duration})")
+    if duration is not None and duration > MAX_DURATION_S:
+        raise ConfigError(f"duration must be at most {MAX_DURATION_S:g} s (24 h simulated; got {duration:g})")
     if model != "official" and model_path:
         raise ConfigError("a model path is only used with the official model (--model official)")
-    check_output_path(video_path, "video")
+    from dexmpc.media.video import VIDEO_SUFFIXES  # light: imageio, no renderer yet
+
+    check_output_path(video_path, "video", VIDEO_SUFFIXES)
+    video_path = Path(video_path).expanduser() if video_path is not None else None
     if not isinstance(video_fps, int) or video_fps <= 0 or round(CONTROL_HZ) % video_fps:
         raise ConfigError(f"video fps must divide the {CONTROL_HZ:g} Hz control rate (got {video_fps})")
     options = dict(task_options or {})
@@ -287,18 +343,22 @@ def run_task(
         pass  # report the part that ran, below
     finally:
         wall = wallclock.perf_counter() - start
-        frames = list(recorder.frames) if recorder is not None else []
-        video = recorder.close() if recorder is not None else None
-        if handle is not None:
-            handle.close()
-        loop.close()
+        with interrupts_held():
+            frames = list(recorder.frames) if recorder is not None else []
+            video = recorder.close() if recorder is not None else None
+            video_error = recorder.error if recorder is not None else None
+            if handle is not None:
+                handle.close()
+            loop.close()
 
     if episode is None:
         elapsed = float(loop.plant.time)
-        metrics = task.metrics(loop.log, elapsed) if loop.log.times else {}
+        metrics = loop.episode_metrics(elapsed) if loop.log.times else {}
         # a real-time run's count died with the loop
         timing = _timing(elapsed, wall, [], None if realtime else loop.lockstep_iterations)
         result = _result(task_name, metrics, config, timing, video, elapsed, interrupted=True)
+        if video_error:
+            result["video_error"] = video_error
         loop.log.frames = frames
         raise EpisodeInterrupted(to_jsonable(result), loop.log)
     simulated = float(duration)
@@ -307,6 +367,8 @@ def run_task(
     timing = _timing(simulated, episode.wall_time_s, episode.plan_times_s, episode.planner_iterations)
     timing["render_s"] = render_s[0]
     result = _result(task_name, episode.metrics, config, timing, video, simulated, interrupted=False)
+    if video_error:  # the run itself is fine: its result is kept, the caller reports this
+        result["video_error"] = video_error
     episode.log.frames = frames
     return to_jsonable(result), episode.log
 

@@ -520,7 +520,9 @@ def write_plots(out: Path, outcome: EvalOutcome) -> list[str]:
 
 
 def prepare_out(out: str | Path) -> Path:
-    """Create the output folder (ConfigError if it cannot be)."""
+    """Create the output folder and check it takes files (ConfigError if not), before any episode."""
+    from dexmpc.runtime.episode import check_output_path
+
     out = Path(out).expanduser()
     if out.exists() and not out.is_dir():
         raise ConfigError(f"cannot write results to {out}: it is a file")
@@ -528,12 +530,14 @@ def prepare_out(out: str | Path) -> Path:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(f"cannot create {out}: {exc.strerror or exc}") from None
+    for name in ("results.json", "eval.json", "results.md"):
+        check_output_path(out / name, "results")
     return out
 
 
 def write_outputs(out: Path, outcome: EvalOutcome, settings: dict, machine: dict) -> dict[str, Path]:
     """results.json, eval.json, results.md and the plots in `out`; returns the paths by kind."""
-    from dexmpc.runtime.episode import write_json
+    from dexmpc.runtime.episode import write_json, write_text_atomic
 
     machine = {**machine, "load_average_end": _load_average()}
     settings = {**settings, "wall_time_s": outcome.wall_time_s}
@@ -560,12 +564,7 @@ def write_outputs(out: Path, outcome: EvalOutcome, settings: dict, machine: dict
         "plots": plots,
     }
     paths["eval.json"] = write_json(out / "eval.json", info)
-    md = out / "results.md"
-    try:
-        md.write_text(results_markdown(outcome, settings, machine, plots))
-    except OSError as exc:
-        raise ConfigError(f"cannot write {md}: {exc.strerror or exc}") from None
-    paths["results.md"] = md
+    paths["results.md"] = write_text_atomic(out / "results.md", results_markdown(outcome, settings, machine, plots))
     for name in plots:
         paths[name] = out / name
     return paths

@@ -15,6 +15,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+import socket
 import threading
 import time
 import traceback
@@ -258,6 +259,29 @@ def _ray():
     return ray
 
 
+RAY_CONNECT_TIMEOUT_S = 3.0
+
+
+def check_ray_reachable(address: str, timeout: float = RAY_CONNECT_TIMEOUT_S) -> None:
+    """ConfigError (one line) when a ``host:port`` / ``ray://host:port`` address takes no TCP
+    connection within `timeout` seconds: ray.init would otherwise retry for minutes. "auto" and
+    "local" are left to Ray."""
+    if address in ("auto", "local"):
+        return
+    hostport = address.removeprefix("ray://")
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConfigError(f"Ray address must be 'auto', 'local', HOST:PORT or ray://HOST:PORT (got {address!r})")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+        if isinstance(exc, TimeoutError) or not exc.strerror:
+            reason = f"no answer within {timeout:g} s"
+        hint = "is `ray start --head` running there?"
+        raise ConfigError(f"cannot reach the Ray cluster at {address}: {reason} ({hint})") from None
+
+
 class RayExecutor:
     """Each evaluation is a Ray task (1 CPU, no retries) on the cluster at `address`.
 
@@ -267,6 +291,7 @@ class RayExecutor:
     """
 
     def __init__(self, fn: EvalFn, address: str, timeout: float | None = None, capacity: int | None = None) -> None:
+        check_ray_reachable(address)
         ray = _ray()
         self._ray = ray
         self._owns_runtime = False

@@ -297,10 +297,13 @@ def _best(study: Any) -> tuple[float | None, dict | None, int | None]:
     return float(best.value), dict(best.params), best.number
 
 
-def _make_executor(settings: SearchSettings, fn: EvalFn, timeout: float | None):
+def _make_executor(settings: SearchSettings, fn: EvalFn, timeout: float | None, remaining: int):
+    """Ray, or local worker processes: as many as asked (default: CPU count), but no more than the
+    evaluations left or the CPUs (one single-threaded evaluation per core)."""
     if settings.ray:
         return RayExecutor(fn, settings.ray, timeout=timeout, capacity=settings.workers)
-    return LocalExecutor(fn, settings.workers or os.cpu_count() or 1, timeout=timeout)
+    cpus = os.cpu_count() or 1
+    return LocalExecutor(fn, max(1, min(settings.workers or cpus, cpus, remaining)), timeout=timeout)
 
 
 def run_search(
@@ -426,7 +429,7 @@ def run_search(
 
     try:
         if finished < total:
-            executor = _make_executor(settings, fn, timeout)
+            executor = _make_executor(settings, fn, timeout, total - finished)
             start_info["executor"] = executor.description
             start_info["capacity"] = executor.capacity
         if on_start is not None:
