@@ -14,6 +14,14 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 OFFICIAL_MODEL = Path("models") / "faive_hand_p0" / "faive_hand.xml"
 
 
+def one_error_line(err: str) -> str:
+    """The only line of `err`, a `dexmpc: error: ...` line (fails otherwise)."""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("dexmpc: error: "), err
+    return lines[0]
+
+
 @pytest.fixture(scope="session")
 def repo_root() -> Path:
     return REPO_ROOT

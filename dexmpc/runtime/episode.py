@@ -197,6 +197,20 @@ def actuator_indices(model: mujoco.MjModel, actuators: Any) -> tuple[int, ...] |
     return tuple(indices)
 
 
+def planner_settings(base: PlannerConfig, overrides: dict | None, model: mujoco.MjModel) -> PlannerConfig:
+    """`base` with the PlannerConfig fields in `overrides` (shared_noise_actuators may name the
+    model's actuators); ConfigError (one line) for a bad value."""
+    if not overrides:
+        return base
+    overrides = dict(overrides)
+    if "shared_noise_actuators" in overrides:
+        overrides["shared_noise_actuators"] = actuator_indices(model, overrides["shared_noise_actuators"])
+    try:
+        return PlannerConfig(**{**base.model_dump(), **overrides})
+    except ValidationError as exc:
+        raise ConfigError(f"bad planner setting {validation_message(exc)}") from None
+
+
 def run_task(
     task_name: str,
     *,
@@ -272,15 +286,7 @@ def run_task(
     task = make_task(task_name, scene, cost, **options)
     if duration is None:
         duration = float(getattr(task, "max_duration", DEFAULT_DURATION_S))
-    planner_config = task.planner_defaults
-    if planner:
-        planner = dict(planner)
-        if "shared_noise_actuators" in planner:
-            planner["shared_noise_actuators"] = actuator_indices(scene.model, planner["shared_noise_actuators"])
-        try:
-            planner_config = PlannerConfig(**{**planner_config.model_dump(), **planner})
-        except ValidationError as exc:
-            raise ConfigError(f"bad planner setting {validation_message(exc)}") from None
+    planner_config = planner_settings(task.planner_defaults, planner, scene.model)
     config = {
         "task": task_name,
         "task_options": task.describe(),
