@@ -75,9 +75,10 @@ def scene():
     return build_scene(SceneOptions())
 
 
-def test_one_divergence_is_counted_and_the_episode_goes_on(scene):
+def test_one_divergence_is_counted_and_the_episode_goes_on(scene, tmp_path, monkeypatch):
     """A NaN velocity makes MuJoCo warn (bad qvel) and reset the simulation to t = 0; the loop
     notices, restarts the plant at the next control time and finishes the episode."""
+    monkeypatch.chdir(tmp_path)  # MuJoCo logs its warning to ./MUJOCO_LOG.TXT
     task = RollingTask(scene)
     loop = ClosedLoop(task, task.planner_defaults.model_copy(update={"num_samples": 4, "horizon": 5}), nthread=1)
 
