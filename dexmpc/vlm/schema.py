@@ -1,7 +1,8 @@
 """The reply a proposer must give, as one spec: the weights template, the JSON schema, the validator.
 
-`TERM_SPECS` (meaning, units, bounds of each of the eight weights of `dexmpc.cost.weights.Weights`)
-drives three things that must agree:
+`TERM_SPECS` (meaning, units, generic bounds of each of the eight weights of
+`dexmpc.cost.weights.Weights`) and a task's `term_ranges` (its allowed range per weight, derived
+from the task's shipped defaults and search space) drive three things that must agree:
 
 - the Python-like weights template in the prompt (`weights_template`),
 - the JSON schema sent to the provider's structured-output mode (`reply_json_schema`),
@@ -15,9 +16,12 @@ model for repair.
 
 from __future__ import annotations
 
+import inspect
 import json
+import math
 import re
 from dataclasses import dataclass
+from functools import cache
 from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
@@ -31,7 +35,11 @@ MAX_CRITERIA = 8
 
 @dataclass(frozen=True)
 class TermSpec:
-    """One weight of Table II: how many components, its allowed range, what it does."""
+    """One weight of Table II: how many components, its generic range, what it does.
+
+    low/high is the range every task allows at least; `term_ranges` widens it per task so that the
+    task's shipped weights fit.
+    """
 
     name: str
     size: int  # 1: a scalar; 3: one weight per hand-frame axis (x, y, z)
@@ -122,6 +130,130 @@ TERM_SPECS: dict[str, TermSpec] = {
 }
 assert tuple(TERM_SPECS) == TERM_NAMES
 
+
+@dataclass(frozen=True)
+class TermRange:
+    """The values a proposer may give one weight (every component of a vector weight).
+
+    log: the weight is non-negative and spans decades, so it is moved by factors (x0.5, x2, x10);
+    0 switches the term off. Otherwise (a signed weight) it is moved linearly across zero.
+    """
+
+    low: float
+    high: float
+    log: bool
+
+    def clip(self, value: float) -> float:
+        return float(min(max(float(value), self.low), self.high))
+
+    def text(self) -> str:
+        bounds = f"[{_short(self.low)}, {_short(self.high)}]"
+        if self.log:
+            return f"{bounds}, log scale: change it by factors (x0.5, x2, x10), 0 turns it off"
+        return f"{bounds}, linear, negative allowed"
+
+
+LOG_MARGIN = 10.0  # a log-scale range reaches a decade above the largest shipped value
+LINEAR_MARGIN = 2.0  # a signed range reaches twice the largest shipped magnitude, both signs
+
+
+def _short(value: float) -> str:
+    return f"{value:g}".replace("e+0", "e").replace("e+", "e").replace("e-0", "e-")
+
+
+def _nice_ceil(value: float) -> float:
+    """The smallest 1, 2 or 5 times a power of ten that is >= value (> 0)."""
+    decade = 10.0 ** math.floor(math.log10(value))
+    return next(m * decade for m in (1.0, 2.0, 5.0, 10.0) if m * decade >= value * (1 - 1e-12))
+
+
+def generic_ranges() -> dict[str, TermRange]:
+    """Every term's generic range (TERM_SPECS), for code that knows no task."""
+    return {name: TermRange(spec.low, spec.high, spec.low >= 0) for name, spec in TERM_SPECS.items()}
+
+
+def _option_choices(task_cls: type) -> dict[str, tuple]:
+    """The values of each task option that changes the task's defaults (``defaults_for``'s keywords).
+
+    A task class may declare them as ``option_choices``; rolling's axes are known here otherwise.
+    """
+    declared = getattr(task_cls, "option_choices", None)
+    if declared:
+        return {k: tuple(v) for k, v in dict(declared).items()}
+    params = inspect.signature(task_cls.defaults_for).parameters
+    named = [p for p in params.values() if p.kind is p.POSITIONAL_OR_KEYWORD or p.kind is p.KEYWORD_ONLY]
+    choices: dict[str, tuple] = {}
+    for param in named:
+        if param.name == "axis":
+            from dexmpc.tasks.rolling import AXES
+
+            choices["axis"] = tuple(AXES)
+        elif param.default is not param.empty:
+            choices[param.name] = (param.default,)
+    return choices
+
+
+def default_variants(task: str) -> list[dict[str, Any]]:
+    """One options dict per variant of the task's defaults (rolling: one per axis; others: ``[{}]``)."""
+    from itertools import product
+
+    from dexmpc.tasks.registry import get_task_class
+
+    choices = _option_choices(get_task_class(task))
+    return [dict(zip(choices, combo, strict=True)) for combo in product(*choices.values())]
+
+
+def shipped_values(task: str) -> dict[str, list[float]]:
+    """Every value the project ships for each weight of `task`: its defaults over all variants, and its
+    search space's grid values and bounds (dexmpc/tuning/spaces/TASK.toml, if there is one)."""
+    from dexmpc.tasks.registry import get_task_class
+    from dexmpc.tuning.space import default_space_path, load_space
+
+    cls = get_task_class(task)
+    values: dict[str, list[float]] = {name: [] for name in TERM_NAMES}
+    base = None
+    for options in default_variants(task):
+        cost, _planner = cls.defaults_for(**options)
+        base = base or cost
+        for name, value in cost.weights.model_dump().items():
+            values[name].extend(float(v) for v in (value if isinstance(value, tuple) else (value,)))
+    try:
+        space = load_space(default_space_path(task), base, task=task)
+    except ConfigError:  # no shipped space for this task
+        return values
+    for axis in space.axes:
+        values[axis.term].extend(axis.values or ())
+        if axis.low is not None:
+            values[axis.term].extend((axis.low, axis.high))
+    return values
+
+
+@cache
+def term_ranges(task: str) -> dict[str, TermRange]:
+    """Each weight's allowed range for `task`: the generic range widened to hold every shipped value.
+
+    Non-negative terms (log scale) reach `LOG_MARGIN` times the largest shipped value, rounded up
+    to 1, 2 or 5 times a power of ten; the signed linear_velocity reaches `LINEAR_MARGIN` times the
+    largest shipped magnitude on both sides of zero.
+    """
+    out = {}
+    shipped = shipped_values(task)
+    for name, generic in generic_ranges().items():
+        values = shipped[name]
+        if generic.log:
+            top = max(values, default=0.0)
+            high = max(generic.high, _nice_ceil(LOG_MARGIN * top)) if top > 0 else generic.high
+            out[name] = TermRange(generic.low, high, True)
+        else:
+            reach = max((abs(v) for v in values), default=0.0)
+            bound = _nice_ceil(LINEAR_MARGIN * reach) if reach > 0 else 0.0
+            out[name] = TermRange(min(generic.low, -bound), max(generic.high, bound), False)
+    return out
+
+
+def _ranges_or_generic(ranges: dict[str, TermRange] | None) -> dict[str, TermRange]:
+    return ranges if ranges is not None else generic_ranges()
+
 # Free text a proposer writes is fed back into later prompts: reject what reads like instructions
 # to the system (prompt injection, commands, code) rather than observations about the hand.
 _INSTRUCTION_PATTERNS: tuple[tuple[str, re.Pattern[str]], ...] = tuple(
@@ -160,23 +292,25 @@ def task_terms(task_name: str, task_cls: type | None = None) -> tuple[str, ...]:
     return tuple(t for t in TERM_NAMES if t != "panda_actuator")
 
 
-def _number(spec: TermSpec) -> Any:
-    return Annotated[float, Field(ge=spec.low, le=spec.high)]
+def _number(bounds: TermRange) -> Any:
+    return Annotated[float, Field(ge=bounds.low, le=bounds.high)]
 
 
-def _field_type(spec: TermSpec) -> Any:
+def _field_type(spec: TermSpec, bounds: TermRange) -> Any:
     if spec.size == 1:
-        return _number(spec)
-    return Annotated[list[_number(spec)], Field(min_length=spec.size, max_length=spec.size)]
+        return _number(bounds)
+    return Annotated[list[_number(bounds)], Field(min_length=spec.size, max_length=spec.size)]
 
 
 _STRICT = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 _Text = Annotated[str, Field(max_length=MAX_TEXT)]
 
 
-def reply_model(terms: tuple[str, ...]) -> type[BaseModel]:
-    """A pydantic model of the reply for exactly these weight terms (all required, bounded)."""
-    weight_fields: dict[str, Any] = {name: (_field_type(TERM_SPECS[name]), ...) for name in terms}
+def reply_model(terms: tuple[str, ...], ranges: dict[str, TermRange] | None = None) -> type[BaseModel]:
+    """A pydantic model of the reply for exactly these weight terms (all required, within `ranges`:
+    a task's `term_ranges`; None: the generic ranges)."""
+    bounds = _ranges_or_generic(ranges)
+    weight_fields: dict[str, Any] = {name: (_field_type(TERM_SPECS[name], bounds[name]), ...) for name in terms}
     weights = create_model("ProposedWeights", __config__=_STRICT, **weight_fields)
     return create_model(
         "WeightsReply",
@@ -192,28 +326,32 @@ def reply_model(terms: tuple[str, ...]) -> type[BaseModel]:
     )
 
 
-def reply_json_schema(terms: tuple[str, ...], *, numeric_bounds: bool = True) -> dict:
+def reply_json_schema(
+    terms: tuple[str, ...], *, numeric_bounds: bool = True, ranges: dict[str, TermRange] | None = None
+) -> dict:
     """The JSON schema of the reply, written out for structured-output modes.
 
     Hand-written rather than pydantic's (which uses prefixItems for tuples and $defs) so it stays
     within what OpenAI's strict json_schema mode accepts. ``numeric_bounds=False`` moves the bounds
     into descriptions, for modes without numeric constraints (Anthropic's output_config format).
+    `ranges` as for `reply_model`.
     """
+    all_bounds = _ranges_or_generic(ranges)
 
-    def number(spec: TermSpec) -> dict:
+    def number(bounds: TermRange) -> dict:
         out: dict[str, Any] = {"type": "number"}
         if numeric_bounds:
-            out |= {"minimum": spec.low, "maximum": spec.high}
+            out |= {"minimum": bounds.low, "maximum": bounds.high}
         return out
 
     props: dict[str, Any] = {}
     for name in terms:
-        spec = TERM_SPECS[name]
-        desc = f"{spec.meaning}; allowed range [{spec.low:g}, {spec.high:g}]"
+        spec, bounds = TERM_SPECS[name], all_bounds[name]
+        desc = f"{spec.meaning}; allowed range {bounds.text()}"
         if spec.size == 1:
-            props[name] = {**number(spec), "description": desc}
+            props[name] = {**number(bounds), "description": desc}
         else:
-            props[name] = {"type": "array", "items": number(spec), "description": desc + " per component (x, y, z)"}
+            props[name] = {"type": "array", "items": number(bounds), "description": desc + "; per component (x, y, z)"}
             if numeric_bounds:
                 props[name] |= {"minItems": spec.size, "maxItems": spec.size}
     criteria: dict[str, Any] = {"type": "array", "items": {"type": "string"}}
@@ -318,8 +456,8 @@ def instruction_reasons(data: Any) -> list[str]:
     return reasons
 
 
-def parse_reply(text: str | None, terms: tuple[str, ...]) -> ParsedReply:
-    """Validate a reply's text strictly; never raises for bad input."""
+def parse_reply(text: str | None, terms: tuple[str, ...], ranges: dict[str, TermRange] | None = None) -> ParsedReply:
+    """Validate a reply's text strictly (weights within `ranges`, see `reply_model`); never raises."""
     if text is None or not text.strip():
         return ParsedReply(None, ["empty reply: expected one JSON object"])
     stripped = text.strip()
@@ -341,7 +479,7 @@ def parse_reply(text: str | None, terms: tuple[str, ...]) -> ParsedReply:
     if not isinstance(data, dict):
         return ParsedReply(None, ["not a JSON object"])
     reasons: list[str] = []
-    model = reply_model(terms)
+    model = reply_model(terms, ranges)
     reply = None
     try:
         reply = model.model_validate(data)
@@ -373,16 +511,18 @@ def baseline_weights(terms: tuple[str, ...]) -> dict[str, Any]:
     return out
 
 
-def clip_weights(weights: dict[str, Any], terms: tuple[str, ...]) -> dict[str, Any]:
-    """Clamp every component into its term's bounds (for proposers that compute weights)."""
+def clip_weights(
+    weights: dict[str, Any], terms: tuple[str, ...], ranges: dict[str, TermRange] | None = None
+) -> dict[str, Any]:
+    """Clamp every component into its term's range (for proposers that compute weights)."""
+    bounds = _ranges_or_generic(ranges)
     out: dict[str, Any] = {}
     for name in terms:
-        spec = TERM_SPECS[name]
         value = weights[name]
-        if spec.size == 1:
-            out[name] = float(min(max(float(value), spec.low), spec.high))
+        if TERM_SPECS[name].size == 1:
+            out[name] = bounds[name].clip(value)
         else:
-            out[name] = [float(min(max(float(v), spec.low), spec.high)) for v in value]
+            out[name] = [bounds[name].clip(v) for v in value]
     return out
 
 
@@ -392,15 +532,21 @@ def _fmt_value(value: Any) -> str:
     return f"{float(value):g}"
 
 
-def weights_template(terms: tuple[str, ...], base: CostConfig, values: dict[str, Any] | None = None) -> str:
+def weights_template(
+    terms: tuple[str, ...],
+    base: CostConfig,
+    values: dict[str, Any] | None = None,
+    ranges: dict[str, TermRange] | None = None,
+) -> str:
     """Python-like lines ``"name": value,  # meaning; residual; norm; range`` for the prompt."""
     values = values or baseline_weights(terms)
+    all_bounds = _ranges_or_generic(ranges)
     lines = []
     for name in terms:
         spec = TERM_SPECS[name]
         norm = base.norms.get(name, DEFAULT_NORMS[name])
         norm_text = norm.name + (f"(p={norm.param:g})" if norm.param else "")
-        bounds = f"each in [{spec.low:g}, {spec.high:g}]" if spec.size > 1 else f"in [{spec.low:g}, {spec.high:g}]"
+        bounds = ("each in " if spec.size > 1 else "in ") + all_bounds[name].text()
         lines.append(
             f'    "{name}": {_fmt_value(values[name])},  # {spec.meaning}. '
             f"Residual: {spec.residual}; norm: {norm_text}; {bounds}"
