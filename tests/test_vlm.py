@@ -35,10 +35,15 @@ from dexmpc.vlm.providers import (
 from dexmpc.vlm.schema import (
     TERM_SPECS,
     baseline_weights,
+    clip_weights,
+    default_variants,
     parse_reply,
     reply_json_schema,
     reply_model,
+    shipped_values,
     task_terms,
+    term_ranges,
+    weights_dict,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -470,7 +475,7 @@ def test_cli_offline_end_to_end_writes_summary_and_report(tmp_path, capsys):
         assert math.isfinite(row["score"]) and row["accepted"]
     frames = sorted((out / "iter_001" / "frames").iterdir())
     assert [p.suffix for p in frames] == [".png", ".png"]
-    assert (out / "iter_001" / "video.mp4").stat().st_size > 0 or not (out / "iter_001" / "video.mp4").exists()
+    assert (out / "iter_001" / "video.mp4").stat().st_size > 0
     page = (out / "report.html").read_text()
     assert "not a vision-language model" in page and "score.png" in page and "strip.jpg" in page
     assert "Iteration 2" in (out / "report.md").read_text()
@@ -489,6 +494,9 @@ def test_cli_offline_end_to_end_writes_summary_and_report(tmp_path, capsys):
         (["--provider", "openai", "--model", "gpt-4o", "--schema-mode", "tool"], "not one of openai's"),
         (["--resume"], "--resume needs --out"),
         (["--provider", "offline", "--video-seconds", "40"], "exceed run seconds"),
+        (["--provider", "offline", "--seed", "-1"], "argument --seed: must be between 0 and 4294967295"),
+        (["--provider", "offline", "--seed", "4294967296"], "argument --seed: must be between 0 and 4294967295"),
+        (["--provider", "offline", "--seed", "1.5"], "argument --seed: not an integer"),
     ],
 )
 def test_cli_user_errors_are_one_line(args, message, capsys, tmp_path):
@@ -507,3 +515,248 @@ def test_cli_missing_api_key(monkeypatch, capsys, tmp_path):
     monkeypatch.delenv("OPENAI_API_KEY")
     assert main(["adapt", "rolling", "--provider", "openai", "--model", "gpt-4o", "--out", str(tmp_path / "k")]) == 2
     assert "OPENAI_API_KEY" in capsys.readouterr().err
+
+
+# --- per-task ranges (issue 15): every shipped weight is a valid reply -------------------------------
+
+
+def _variants() -> list[tuple[str, dict]]:
+    from dexmpc.tasks.registry import task_names
+
+    return [(task, options) for task in task_names() for options in default_variants(task)]
+
+
+def _variant_id(case) -> str:
+    task, options = case
+    return task + "".join(f"{v}" for v in options.values())
+
+
+def _default_reply(task: str, options: dict) -> tuple[str, tuple[str, ...]]:
+    from dexmpc.tasks.registry import get_task_class
+
+    cls = get_task_class(task)
+    terms = task_terms(task, cls)
+    cost, _planner = cls.defaults_for(**options)
+    return json.dumps(reply(weights={}) | {"weights": weights_dict(cost.weights, terms)}), terms
+
+
+@pytest.mark.parametrize("case", _variants(), ids=_variant_id)
+def test_shipped_default_weights_pass_the_reply_validator(case):
+    task, options = case
+    reply_text, terms = _default_reply(task, options)
+    parsed = parse_reply(reply_text, terms, term_ranges(task))
+    assert parsed.accepted, parsed.reasons
+
+
+def test_rolling_minus_y_defaults_are_outside_the_generic_ranges():
+    reply_text, terms = _default_reply("rolling", {"axis": "-y"})
+    assert not parse_reply(reply_text, terms).accepted  # what the per-task ranges fix
+
+
+def test_default_variants_are_rolling_s_six_axes():
+    from dexmpc.tasks.rolling import AXES
+
+    assert default_variants("rolling") == [{"axis": axis} for axis in AXES]
+
+
+@pytest.mark.parametrize("task", ["rolling", "flipping", "flipping_arm", "catching"])
+def test_search_space_values_and_bounds_lie_inside_the_task_ranges(task):
+    from dexmpc.tuning.space import default_space_path, load_space
+
+    ranges = term_ranges(task)
+    space = load_space(default_space_path(task), task=task)
+    outside = [
+        (axis.name, v)
+        for axis in space.axes
+        for v in (*(axis.values or ()), axis.low, axis.high)
+        if v is not None and not ranges[axis.term].low <= v <= ranges[axis.term].high
+    ]
+    assert outside == []
+
+
+@pytest.mark.parametrize("task", ["rolling", "flipping", "flipping_arm", "catching"])
+def test_ranges_reach_a_decade_above_every_shipped_log_scale_value(task):
+    ranges, values = term_ranges(task), shipped_values(task)
+    short = [name for name, r in ranges.items() if r.log and values[name] and r.high < 10 * max(values[name])]
+    assert short == []
+
+
+@pytest.mark.parametrize("task", ["rolling", "flipping", "flipping_arm", "catching"])
+def test_schema_bounds_are_the_task_ranges(task):
+    ranges = term_ranges(task)
+    terms = task_terms(task)
+    props = reply_json_schema(terms, ranges=ranges)["properties"]["weights"]["properties"]
+    found = {name: (props[name].get("items") or props[name]) for name in terms}
+    assert {n: (b["minimum"], b["maximum"]) for n, b in found.items()} == {
+        n: (ranges[n].low, ranges[n].high) for n in terms
+    }
+
+
+def test_reply_model_rejects_a_weight_above_the_task_range():
+    high = term_ranges("rolling")["in_hand"].high
+    parsed = parse_reply(_with("weights.in_hand", [100, 1.01 * high, 100]), TERMS, term_ranges("rolling"))
+    assert any(r.startswith("weights.in_hand.1: Input should be less than or equal to") for r in parsed.reasons)
+
+
+def test_linear_velocity_range_crosses_zero_linearly():
+    r = term_ranges("flipping")["linear_velocity"]
+    assert not r.log and r.low < -200 < 80 < r.high
+
+
+def test_template_asks_for_multiplicative_steps_on_log_scale_weights():
+    prompts = Prompts(AdaptSettings(task="rolling", description="Rotate the ball"))
+    line = next(x for x in prompts.first().splitlines() if x.strip().startswith('"in_hand"'))
+    assert "each in [0, 2e7], log scale: change it by factors (x0.5, x2, x10)" in line
+
+
+def test_clipping_keeps_the_shipped_rolling_weights():
+    from dexmpc.tasks.rolling import RollingTask
+
+    weights = weights_dict(RollingTask.defaults_for(axis="-y")[0].weights, TERMS)
+    assert clip_weights(weights, TERMS, term_ranges("rolling")) == weights
+
+
+# --- unreadable HTTP bodies and huge replies (issue 16) ---------------------------------------------
+
+UNREADABLE = {
+    "not json": Step(raw_body=b"upstream proxy says hello, not JSON"),
+    "empty": Step(raw_body=b""),
+    "html": Step(raw_body=b"<!doctype html><html><body><h1>Sign in</h1></body></html>", content_type="text/html"),
+}
+KINDS = ["openai", "anthropic"]
+
+
+@pytest.mark.parametrize("case", sorted(UNREADABLE))
+@pytest.mark.parametrize("kind", KINDS)
+def test_an_unreadable_body_comes_back_as_a_one_line_problem(kind, case):
+    with VLMServer([UNREADABLE[case]]) as server:
+        completion = _provider(kind, server).complete(_frames_request(0, 0))
+    assert completion.problem.startswith("HTTP 200 with") and "\n" not in completion.problem
+
+
+@pytest.mark.parametrize("case", sorted(UNREADABLE))
+@pytest.mark.parametrize("kind", KINDS)
+def test_an_unreadable_body_is_repaired_like_a_bad_reply(kind, case, fake_run, tmp_path):
+    script = [UNREADABLE[case], Step(text(weights={"orientation": 40.0}))]
+    with VLMServer(script) as server:
+        summary = Adaptation(_settings(iterations=1), _provider(kind, server), tmp_path / "s").run()
+    row = summary["iterations"][0]
+    assert (row["weights_source"], row["weights"]["orientation"]) == ("repair", 40.0)
+
+
+@pytest.mark.parametrize("case", sorted(UNREADABLE))
+@pytest.mark.parametrize("kind", KINDS)
+def test_an_unreadable_body_then_a_bad_repair_keeps_the_previous_weights(kind, case, fake_run, tmp_path):
+    script = [Step(text(weights={"orientation": 40.0})), UNREADABLE[case], Step("no JSON here")]
+    with VLMServer(script) as server:
+        summary = Adaptation(_settings(iterations=2), _provider(kind, server), tmp_path / "s").run()
+    row = summary["iterations"][1]
+    assert (row["weights_source"], row["weights"]["orientation"]) == ("previous", 40.0)
+
+
+@pytest.mark.parametrize("case", sorted(UNREADABLE))
+@pytest.mark.parametrize("kind", KINDS)
+def test_two_unreadable_bodies_in_a_row_stop_the_loop(kind, case, fake_run, tmp_path):
+    with VLMServer([UNREADABLE[case], UNREADABLE[case]]) as server:
+        loop = Adaptation(_settings(iterations=1), _provider(kind, server), tmp_path / "s")
+        with pytest.raises(ProviderError, match="two unreadable replies in a row") as err:
+            loop.run()
+    assert not err.value.fatal
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_cli_unreadable_server_exits_1_with_the_resume_hint(kind, fake_run, tmp_path, capsys):
+    from dexmpc.cli.main import main
+
+    html = UNREADABLE["html"]
+    with VLMServer([Step(text()), html, html]) as server:
+        url = server.url + ("/v1" if kind == "openai" else "")
+        args = ["adapt", "rolling", "--provider", kind, "--model", "m", "--base-url", url, "--max-retries", "0"]
+        code = main([*args, "--iterations", "2", "--run-seconds", "1", "--video-seconds", "1", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 1 and f"continue with: dexmpc adapt rolling --out {tmp_path} --resume" in err
+
+
+def test_cli_unreadable_server_writes_one_line_messages_only(fake_run, tmp_path, capsys):
+    from dexmpc.cli.main import main
+
+    html = UNREADABLE["html"]
+    with VLMServer([Step(text()), html, html]) as server:
+        args = ["adapt", "rolling", "--provider", "openai", "--model", "m", "--base-url", server.url + "/v1"]
+        main([*args, "--iterations", "2", "--run-seconds", "1", "--video-seconds", "1", "--out", str(tmp_path)])
+    lines = capsys.readouterr().err.splitlines()
+    assert [line for line in lines if not line.startswith("dexmpc: ")] == []
+
+
+HUGE = "x" * 1_000_000  # a 1 MB reply (issue 16 saw 20 MB echoed and stored whole)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_huge_reply_is_stored_cut_with_a_marker(kind, fake_run, tmp_path):
+    with VLMServer([Step(HUGE), Step(text())]) as server:
+        Adaptation(_settings(iterations=1), _provider(kind, server), tmp_path).run()
+    stored = (tmp_path / "iter_001" / "reply.txt").read_text()
+    assert len(stored) < adapt_mod.MAX_STORED_REPLY + 200 and "[... cut: the reply had 1000000 characters" in stored
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_huge_reply_is_echoed_cut_in_the_repair_turn(kind, fake_run, tmp_path):
+    with VLMServer([Step(HUGE), Step(text())]) as server:
+        Adaptation(_settings(iterations=1), _provider(kind, server), tmp_path).run()
+        repair = server.requests[1].body
+    echoed = json.dumps(repair["messages"][-2])
+    assert len(echoed) < adapt_mod.MAX_ECHOED_REPLY + 400 and "[... cut: the reply had" in echoed
+
+
+# --- the session marker and the seed (issue 16) -------------------------------------------------------
+
+
+def test_settings_reject_a_seed_numpy_cannot_take():
+    with pytest.raises(ConfigError, match="seed must be an integer from 0 to 4294967295"):
+        _settings(seed=-1).validate()
+
+
+def test_cli_bad_seed_creates_nothing(tmp_path, capsys):
+    from dexmpc.cli.main import main
+
+    main(["adapt", "rolling", "--provider", "offline", "--seed", "-1", "--out", str(tmp_path / "s")])
+    assert not (tmp_path / "s").exists()
+
+
+@pytest.fixture
+def failing_first_run(fake_run, monkeypatch):
+    """The first run fails as a real one can (a TaskError); later ones use fake_run."""
+    from dexmpc.tasks.base import TaskError
+
+    working = adapt_mod.run_task
+    calls = []
+
+    def run_task(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise TaskError("the run failed")
+        return working(*args, **kwargs)
+
+    monkeypatch.setattr(adapt_mod, "run_task", run_task)
+
+
+def test_a_session_whose_first_run_fails_leaves_no_session_marker(failing_first_run, tmp_path):
+    with VLMServer(default=Step(text())) as server, pytest.raises(Exception, match="the run failed"):
+        Adaptation(_settings(iterations=1), _provider("openai", server), tmp_path).run()
+    assert not (tmp_path / "session.json").exists()
+
+
+def test_a_failed_first_run_does_not_block_the_next_session(failing_first_run, tmp_path):
+    with VLMServer(default=Step(text())) as server:
+        with pytest.raises(Exception, match="the run failed"):
+            Adaptation(_settings(iterations=1), _provider("openai", server), tmp_path).run()
+        summary = Adaptation(_settings(iterations=1), _provider("openai", server), tmp_path).run()
+    assert [r["iteration"] for r in summary["iterations"]] == [1]
+
+
+def test_the_session_marker_is_written_with_the_first_checkpoint(fake_run, tmp_path):
+    with VLMServer(default=Step(text())) as server:
+        loop = Adaptation(_settings(iterations=1), _provider("openai", server), tmp_path)
+        before = loop.started
+        loop.run()
+    assert (before, loop.started) == (False, True)

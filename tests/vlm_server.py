@@ -28,6 +28,8 @@ class Step:
     anthropic_block: str = "auto"  # "tool", "text" or "auto" (tool when text is a JSON object)
     input_tokens: int = 100
     output_tokens: int = 50
+    raw_body: bytes | None = None  # sent as the whole HTTP body instead of a protocol reply
+    content_type: str = "application/json"
 
 
 def rate_limited() -> Step:
@@ -80,14 +82,21 @@ class VLMServer:
                     error = {"type": "error", "error": {"type": "rate_limit_error", "message": "slow down"}}
                     self._send(step.status, error, step.headers)
                     return
+                if step.raw_body is not None:
+                    self._send_bytes(200, step.raw_body, step.content_type, step.headers)
+                    return
                 model = body.get("model", "test-model")
                 payload = _openai(step, model) if kind == "openai" else _anthropic(step, model)
                 self._send(200, payload, step.headers)
 
             def _send(self, status: int, payload: dict, headers: dict[str, str] | None = None) -> None:
-                data = json.dumps(payload).encode()
+                self._send_bytes(status, json.dumps(payload).encode(), "application/json", headers)
+
+            def _send_bytes(
+                self, status: int, data: bytes, content_type: str, headers: dict[str, str] | None = None
+            ) -> None:
                 self.send_response(status)
-                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Type", content_type)
                 self.send_header("Content-Length", str(len(data)))
                 for key, value in (headers or {}).items():
                     self.send_header(key, value)

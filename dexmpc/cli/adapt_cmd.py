@@ -4,6 +4,11 @@
                  [--iterations 4] [--run-seconds 30] [--video-seconds 10] [--frames 10] [--out DIR] [--resume]
 
 API keys come only from the environment (OPENAI_API_KEY, ANTHROPIC_API_KEY, or --api-key-env).
+
+Exit codes: 0 the session ran (a rejected reply is repaired once, else the previous weights are
+kept); 1 the provider gave no usable answer (connection, 5xx or 429 after the SDK's retries, or two
+unreadable HTTP bodies in a row) -- the finished iterations are kept and --resume continues them;
+2 bad input or a fatal provider error (bad key, 4xx); 130 interrupted.
 """
 
 from __future__ import annotations
@@ -22,9 +27,16 @@ from dexmpc.runtime.episode import EpisodeInterrupted
 from dexmpc.tasks.registry import task_names
 
 PROG = "dexmpc"
+MAX_SEED = 2**32 - 1  # as dexmpc.vlm.adapt.MAX_SEED (not imported here: the CLI loads the loop lazily)
 EXIT_PROVIDER = 1
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
+EXIT_CODES_HELP = (
+    "exit codes: 0 done (a bad reply is repaired once, else the previous weights are kept); "
+    "1 the provider gave no usable answer after retries, or two unreadable HTTP bodies in a row "
+    "(finished iterations are kept: continue with --resume); 2 bad input or a fatal provider error "
+    "(bad key, 4xx); 130 interrupted"
+)
 
 # The paper's task descriptions (Sec. III-C), used when --describe is not given.
 DEFAULT_DESCRIPTIONS = {
@@ -74,6 +86,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
             "run with its metrics and proposes again. Every iteration is checkpointed in --out; --resume "
             "continues after the last finished one. API keys are read from the environment only."
         ),
+        epilog=EXIT_CODES_HELP,
         allow_abbrev=False,
     )
     p.add_argument("task", metavar="TASK", help=f"task name: {', '.join(task_names())}")
@@ -101,7 +114,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--video-size", type=_size, metavar="WxH", help="size of the MP4 kept per run (default: 320x240)")
     p.add_argument("--video-fps", type=int, choices=(1, 2, 3, 5, 6, 10, 15, 30), help="MP4 frame rate (default: 10)")
     p.add_argument("--axis", help="rolling axis: +x -x +y -y +z -z (default: the task's)")
-    p.add_argument("--seed", type=int, help="random seed of every run (default: 0)")
+    p.add_argument("--seed", type=integer(0, MAX_SEED), help=f"random seed of every run, 0 to {MAX_SEED} (default: 0)")
     p.add_argument("--out", metavar="DIR", help="session folder (default: runs/adapt/TASK-TIMESTAMP)")
     p.add_argument(
         "--resume", action="store_true", help="continue the session in --out after its last finished iteration"
@@ -220,15 +233,21 @@ def run(args: argparse.Namespace) -> int:
     loop = Adaptation(settings, provider, out_dir, resume=args.resume, progress=_say)
     if loop.history:
         _say(f"resuming {out_dir} after iteration {len(loop.history)}")
+
+    def how_to_continue() -> str:
+        if loop.started:
+            return f"the finished iterations are kept; continue with: dexmpc adapt {args.task} --out {out_dir} --resume"
+        return "no iteration finished, so there is nothing to resume; run the same command again"
+
     try:
         summary = loop.run()
     except ProviderError as exc:
         _say(f"error: {exc}")
         if not exc.fatal:
-            _say(f"the finished iterations are kept; continue with: dexmpc adapt {args.task} --out {out_dir} --resume")
+            _say(how_to_continue())
         return EXIT_USAGE if exc.fatal else EXIT_PROVIDER
     except (EpisodeInterrupted, KeyboardInterrupt):
-        _say(f"interrupted; continue with: dexmpc adapt {args.task} --out {out_dir} --resume")
+        _say(f"interrupted; {how_to_continue()}")
         return EXIT_INTERRUPTED
     _print_summary(summary, out_dir)
     return 0

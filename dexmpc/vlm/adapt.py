@@ -13,6 +13,14 @@ The loop, per iteration i:
    fixed side camera (MP4 kept for people), sample ``frames`` frames for the proposer, score.
 4. Checkpoint: everything of the iteration is written to ``iter_NNN.partial/`` and renamed to
    ``iter_NNN/`` in one step; then summary.json, best_weights.toml and the report are rewritten.
+   The session marker (session.json) is written with iteration 1's checkpoint, so a session whose
+   first iteration never finished leaves nothing that blocks a new one in the same folder.
+
+A reply that cannot be used -- invalid JSON or weights, or an HTTP 200 whose body is no API reply
+at all (empty, not JSON, a web page) -- gets one repair turn; if that fails too, the previous
+weights are kept. Two unreadable bodies in a row stop the loop with a `ProviderError` (the server
+does not speak the protocol). Replies are stored cut to `MAX_STORED_REPLY` characters and echoed
+in the repair turn cut to `MAX_ECHOED_REPLY`.
 
 Stops after ``iterations`` iterations, when the proposer judges the last run a success (unless
 ``stop_on_success`` is off), or when the token budget is spent. ``resume`` continues after the last
@@ -45,13 +53,15 @@ from dexmpc.models.scene import SceneOptions
 from dexmpc.planners.predictive_sampling import PlannerConfig
 from dexmpc.runtime.episode import run_task, to_jsonable
 from dexmpc.tasks.registry import get_task_class
-from dexmpc.vlm.providers import Completion, ImagePart, Provider, Request, redact
+from dexmpc.vlm.providers import Completion, ImagePart, Provider, ProviderError, Request, redact
 from dexmpc.vlm.schema import (
+    ParsedReply,
     baseline_weights,
     format_weights,
     merged_cost,
     parse_reply,
     task_terms,
+    term_ranges,
     weights_template,
 )
 
@@ -78,6 +88,11 @@ SUMMARY_FILE = "summary.json"
 STOP_FILE = "stop.json"
 RECORD_FILE = "record.json"
 PARTIAL_SUFFIX = ".partial"
+MAX_SEED = 2**32 - 1  # numpy's seeds are unsigned 32-bit
+# what a session that never started may leave behind (killed in iteration 1, or failed in its run)
+UNSTARTED_LEFTOVERS = ("iter_001" + PARTIAL_SUFFIX, SESSION_FILE + ".tmp")
+MAX_STORED_REPLY = 64 * 1024  # characters of one reply kept in the session folder
+MAX_ECHOED_REPLY = 4 * 1024  # characters of a rejected reply sent back in the repair turn
 
 PROMPTS = resources.files("dexmpc.vlm") / "prompts"
 
@@ -99,6 +114,13 @@ def metric_help() -> dict[str, str]:
             key, text = (part.strip() for part in line.split("|", 1))
             out[key] = text
     return out
+
+
+def cut_reply(text: str, limit: int) -> str:
+    """`text` cut to `limit` characters, with a marker saying so (a reply may be megabytes)."""
+    if len(text) <= limit:
+        return text
+    return text[:limit] + f"\n[... cut: the reply had {len(text)} characters; only the first {limit} are kept]"
 
 
 # --- settings ------------------------------------------------------------------------------------
@@ -140,6 +162,8 @@ class AdaptSettings:
             )
         if self.iterations < 1:
             raise ConfigError(f"iterations must be >= 1 (got {self.iterations})")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
+            raise ConfigError(f"seed must be an integer from 0 to {MAX_SEED} (got {self.seed!r})")
         for name in ("run_seconds", "video_seconds"):
             value = getattr(self, name)
             if not math.isfinite(value) or value <= 0:
@@ -252,6 +276,7 @@ class Prompts:
         cls = get_task_class(settings.task)
         self.settings = settings
         self.terms = task_terms(settings.task, cls)
+        self.ranges = term_ranges(settings.task)
         self.base_cost, planner = task_defaults(settings)
         timestep = SceneOptions().timestep
         s = settings
@@ -268,7 +293,7 @@ class Prompts:
             "weights_template.py.txt",
             task=s.task,
             horizon=planner.horizon,
-            terms=weights_template(self.terms, self.base_cost),
+            terms=weights_template(self.terms, self.base_cost, ranges=self.ranges),
         )
         options = session_options(s)
         axis = options.get("axis")
@@ -475,13 +500,24 @@ class Adaptation:
             session["resumed"] = [*saved.get("resumed", []), dt.datetime.now(dt.UTC).isoformat(timespec="seconds")]
             _write_json(session_path, session)
             return
-        if self.out_dir.exists() and any(self.out_dir.iterdir()):
-            raise ConfigError(f"{self.out_dir} is not empty and holds no adaptation session; choose another --out")
+        if self.out_dir.exists() and not self.out_dir.is_dir():
+            raise ConfigError(f"{self.out_dir} is not a folder; choose another --out")
+        if self.out_dir.exists():
+            others = [p.name for p in self.out_dir.iterdir() if p.name not in UNSTARTED_LEFTOVERS]
+            if others:
+                raise ConfigError(f"{self.out_dir} is not empty and holds no adaptation session; choose another --out")
         try:
             self.out_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise ConfigError(f"cannot create {self.out_dir}: {exc.strerror or exc}") from None
-        _write_json(session_path, self._session())
+        (self.out_dir / (SESSION_FILE + ".tmp")).unlink(missing_ok=True)  # the partial goes in load_history
+        # session.json is written when iteration 1 is checkpointed (`started`): a session whose first
+        # run fails leaves no marker that would block the next attempt in the same folder
+
+    @property
+    def started(self) -> bool:
+        """Whether the session holds a finished iteration (and so can be resumed)."""
+        return (self.out_dir / SESSION_FILE).is_file()
 
     # -- one proposal ----------------------------------------------------------------------------
 
@@ -521,18 +557,25 @@ class Adaptation:
             user_text=user,
             images=images,
             terms=self.terms,
+            ranges=self.prompts.ranges,
             max_tokens=s.max_reply_tokens,
             context=self._context(),
         )
 
+    def _ask(self, request: Request, folder: Path, prefix: str) -> tuple[Completion, ParsedReply]:
+        """One call: write the request and the (cut) reply, validate the reply."""
+        _write_json(folder / f"{prefix}request.json", {"proposer": self.provider.label, **request.record()})
+        completion = self.provider.complete(request)
+        _write_text(folder / f"{prefix}reply.txt", cut_reply(completion.text, MAX_STORED_REPLY))
+        if completion.problem is not None:
+            return completion, ParsedReply(None, [completion.problem])
+        return completion, parse_reply(completion.text, self.terms, self.prompts.ranges)
+
     def _propose(self, iteration: int, folder: Path) -> Proposal:
         start = time.perf_counter()
         request = self._request(iteration)
-        _write_json(folder / "request.json", {"proposer": self.provider.label, **request.record()})
-        completion = self.provider.complete(request)
-        _write_text(folder / "reply.txt", completion.text)
+        completion, parsed = self._ask(request, folder, "")
         completions = [completion]
-        parsed = parse_reply(completion.text, self.terms)
         reasons: list[str] = []
         source = "reply"
         if not parsed.accepted:
@@ -543,19 +586,20 @@ class Adaptation:
                 user_text=request.user_text,
                 images=[],  # the repair is about the format; the frames are not sent again
                 terms=self.terms,
+                ranges=request.ranges,
                 max_tokens=request.max_tokens,
-                prior_reply=completion.text,
+                prior_reply=cut_reply(completion.text, MAX_ECHOED_REPLY),
                 repair_text=self.prompts.repair(parsed.reasons),
                 context=request.context,
             )
-            _write_json(folder / "repair_request.json", repair.record())
-            completion = self.provider.complete(repair)
-            _write_text(folder / "repair_reply.txt", completion.text)
-            completions.append(completion)
-            parsed = parse_reply(completion.text, self.terms)
+            repaired, parsed = self._ask(repair, folder, "repair_")
+            completions.append(repaired)
             source = "repair"
             if not parsed.accepted:
                 reasons += [f"repair: {r}" for r in parsed.reasons]
+                if completion.problem is not None and repaired.problem is not None:
+                    # nothing a model could fix: the server at the URL does not answer in the protocol
+                    raise ProviderError(f"{self.provider.name}: two unreadable replies in a row ({repaired.problem})")
         elapsed = time.perf_counter() - start
         if parsed.accepted:
             data = parsed.reply.model_dump()  # type: ignore[union-attr]
@@ -687,6 +731,8 @@ class Adaptation:
         )
         timing["ours_cpu_s"] = _cpu_seconds() - cpu0  # all threads and the ffmpeg child: load-independent
         _write_json(folder / RECORD_FILE, record)
+        if not self.started:
+            _write_json(self.out_dir / SESSION_FILE, self._session())
         os.replace(folder, final)  # the iteration is finished only from here on
         self.history.append(record)
         t0 = time.perf_counter()

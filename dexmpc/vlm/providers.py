@@ -33,7 +33,7 @@ from typing import Any, Protocol
 from urllib.parse import urlsplit, urlunsplit
 
 from dexmpc.cost.weights import ConfigError
-from dexmpc.vlm.schema import TERM_SPECS, clip_weights, reply_json_schema
+from dexmpc.vlm.schema import TERM_SPECS, TermRange, clip_weights, reply_json_schema, term_ranges
 
 PLACEHOLDER_KEY = "not-needed"  # for local servers that take no key; never a real credential
 
@@ -56,6 +56,7 @@ class Request:
     user_text: str
     images: list[ImagePart]
     terms: tuple[str, ...]
+    ranges: dict[str, TermRange] | None = None  # the task's allowed ranges (None: the generic ones)
     max_tokens: int = 2000
     schema_name: str = "weights_reply"
     prior_reply: str | None = None  # repair: the rejected reply ...
@@ -64,7 +65,7 @@ class Request:
 
     @property
     def schema(self) -> dict:
-        return reply_json_schema(self.terms)
+        return reply_json_schema(self.terms, ranges=self.ranges)
 
     def record(self) -> dict:
         """JSON-safe: the texts and schema verbatim, images as file references with hashes."""
@@ -92,6 +93,8 @@ class Completion:
     request_id: str | None = None
     stop_reason: str | None = None
     latency_s: float = 0.0
+    problem: str | None = None  # the HTTP reply was not a readable API reply; text is its raw body
+
 
     @property
     def tokens(self) -> int:
@@ -105,6 +108,7 @@ class Completion:
             "request_id": self.request_id,
             "stop_reason": self.stop_reason,
             "latency_s": self.latency_s,
+            "problem": self.problem,
         }
 
 
@@ -186,6 +190,26 @@ def _sdk_error(exc: Exception, sdk: Any, provider: str) -> ProviderError:
         fatal = status is not None and 400 <= status < 500 and status not in (408, 409, 429)
         return ProviderError(f"{provider}: HTTP {status}: {message}", fatal=fatal)
     return ProviderError(f"{provider}: {type(exc).__name__}: {_one_line(exc)}")
+
+
+def _body_text(raw: Any) -> str:
+    """The HTTP body of an SDK raw response (openai: a property, anthropic: a method)."""
+    text = raw.text
+    return text() if callable(text) else text
+
+
+def _unreadable(provider: str, raw: Any, body: str, latency: float) -> Completion:
+    """A completion for an HTTP 200 whose body is not the API's reply (not JSON, empty, a web page)."""
+    kind = raw.headers.get("content-type", "no content type").split(";")[0].strip()
+    shape = "an empty body" if not body.strip() else f"{len(body)} characters of {kind}"
+    excerpt = f": {_one_line(body, 80)}" if body.strip() else ""
+    problem = f"HTTP {raw.status_code} with {shape}, not a reply of the {provider} API{excerpt}"
+    return Completion(text=body, latency_s=latency, problem=problem)
+
+
+# what an SDK's parse of a malformed body raises: JSON errors, and attribute or type errors of a
+# body whose JSON has the wrong shape (the SDKs build their models without validation)
+_BAD_BODY = (ValueError, TypeError, AttributeError, KeyError, IndexError)
 
 
 class OpenAIProvider:
@@ -272,16 +296,21 @@ class OpenAIProvider:
             kwargs["response_format"] = {"type": "json_object"}
         start = time.perf_counter()
         try:
-            response = self._client.chat.completions.create(**kwargs)
+            raw = self._client.chat.completions.with_raw_response.create(**kwargs)
         except self._sdk.APIError as exc:
             raise _sdk_error(exc, self._sdk, self.name) from None
         latency = time.perf_counter() - start
-        if not response.choices:
-            raise ProviderError(f"{self.name}: the reply has no choices")
-        choice = response.choices[0]
-        message = choice.message
-        text = message.content or ""
-        refusal = getattr(message, "refusal", None)
+        body = _body_text(raw)
+        try:
+            response = raw.parse()
+            if not isinstance(response, self._sdk.types.chat.ChatCompletion) or not response.choices:
+                return _unreadable(self.name, raw, body, latency)
+            choice = response.choices[0]
+            message = choice.message
+            text = message.content or ""
+            refusal = getattr(message, "refusal", None)
+        except (*_BAD_BODY, self._sdk.APIResponseValidationError):
+            return _unreadable(self.name, raw, body, latency)
         if refusal and not text:
             text = f"(refused: {refusal})"
         usage = response.usage
@@ -384,22 +413,28 @@ class AnthropicProvider:
             ]
             kwargs["tool_choice"] = {"type": "tool", "name": TOOL_NAME}
         elif self.schema_mode == "output_format":
-            kwargs["output_config"] = {
-                "format": {"type": "json_schema", "schema": reply_json_schema(request.terms, numeric_bounds=False)}
-            }
+            schema = reply_json_schema(request.terms, numeric_bounds=False, ranges=request.ranges)
+            kwargs["output_config"] = {"format": {"type": "json_schema", "schema": schema}}
         start = time.perf_counter()
         try:
-            response = self._client.messages.create(**kwargs)
+            raw = self._client.messages.with_raw_response.create(**kwargs)
         except self._sdk.APIError as exc:
             raise _sdk_error(exc, self._sdk, self.name) from None
         latency = time.perf_counter() - start
-        text = None
-        for block in response.content:
-            if getattr(block, "type", None) == "tool_use" and getattr(block, "name", None) == TOOL_NAME:
-                text = json.dumps(block.input)
-                break
-        if text is None:
-            text = "".join(getattr(b, "text", "") for b in response.content if getattr(b, "type", None) == "text")
+        body = _body_text(raw)
+        try:
+            response = raw.parse()
+            if not isinstance(response, self._sdk.types.Message) or not isinstance(response.content, list):
+                return _unreadable(self.name, raw, body, latency)
+            text = None
+            for block in response.content:
+                if getattr(block, "type", None) == "tool_use" and getattr(block, "name", None) == TOOL_NAME:
+                    text = json.dumps(block.input)
+                    break
+            if text is None:
+                text = "".join(getattr(b, "text", "") for b in response.content if getattr(b, "type", None) == "text")
+        except (*_BAD_BODY, self._sdk.APIResponseValidationError):
+            return _unreadable(self.name, raw, body, latency)
         usage = response.usage
         return Completion(
             text=text,
@@ -553,8 +588,9 @@ class OfflineProposer:
         terms = tuple(context["terms"])
         history = context.get("history", [])
         task = context["task"]
+        ranges = term_ranges(task)
         if not history:
-            weights = clip_weights(context["baseline"], terms)
+            weights = clip_weights(context["baseline"], terms, ranges)
             return {
                 "observation": "",
                 "previous_run_succeeded": None,
@@ -572,7 +608,7 @@ class OfflineProposer:
         # the same moves at softer levels (a failed step is retried smaller, as a step-size rule)
         for level in range(MOVE_LEVELS):
             for move in moves:
-                candidate = clip_weights(_move(best["weights"], move, level), terms)
+                candidate = clip_weights(_move(best["weights"], move, level), terms, ranges)
                 if not any(_same(candidate, t) for t in tried):
                     proposal = candidate
                     chosen = move if level == 0 else f"{move} (softened, level {level})"
@@ -581,7 +617,7 @@ class OfflineProposer:
                 break
         if proposal is None:
             rng = random.Random(self.seed * 1009 + len(history))
-            proposal = clip_weights(_perturb(best["weights"], rng), terms)
+            proposal = clip_weights(_perturb(best["weights"], rng), terms, ranges)
             chosen = "random log-normal step"
         return {
             "observation": f"(no video watched) last run, iteration {last['iteration']}: {last_text}.",
