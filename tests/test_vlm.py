@@ -494,8 +494,8 @@ def test_cli_offline_end_to_end_writes_summary_and_report(tmp_path, capsys):
         (["--provider", "openai", "--model", "gpt-4o", "--schema-mode", "tool"], "not one of openai's"),
         (["--resume"], "--resume needs --out"),
         (["--provider", "offline", "--video-seconds", "40"], "exceed run seconds"),
-        (["--provider", "offline", "--seed", "-1"], "argument --seed: must be between 0 and 4294967295"),
-        (["--provider", "offline", "--seed", "4294967296"], "argument --seed: must be between 0 and 4294967295"),
+        (["--provider", "offline", "--seed", "-1"], "argument --seed: a seed must be an integer from 0 to 4294967295"),
+        (["--provider", "offline", "--seed", "4294967296"], "a seed must be an integer from 0 to 4294967295"),
         (["--provider", "offline", "--seed", "1.5"], "argument --seed: not an integer"),
     ],
 )

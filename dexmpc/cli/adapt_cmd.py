@@ -21,13 +21,12 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from dexmpc.cli.argtypes import integer, number
+from dexmpc.cli.argtypes import SEED_LIMIT, integer, number, seed
 from dexmpc.cost.weights import ConfigError
 from dexmpc.runtime.episode import EpisodeInterrupted
 from dexmpc.tasks.registry import task_names
 
 PROG = "dexmpc"
-MAX_SEED = 2**32 - 1  # as dexmpc.vlm.adapt.MAX_SEED (not imported here: the CLI loads the loop lazily)
 EXIT_PROVIDER = 1
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
@@ -114,7 +113,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--video-size", type=_size, metavar="WxH", help="size of the MP4 kept per run (default: 320x240)")
     p.add_argument("--video-fps", type=int, choices=(1, 2, 3, 5, 6, 10, 15, 30), help="MP4 frame rate (default: 10)")
     p.add_argument("--axis", help="rolling axis: +x -x +y -y +z -z (default: the task's)")
-    p.add_argument("--seed", type=integer(0, MAX_SEED), help=f"random seed of every run, 0 to {MAX_SEED} (default: 0)")
+    p.add_argument("--seed", type=seed, help=f"random seed of every run, 0 to {SEED_LIMIT - 1} (default: 0)")
     p.add_argument("--out", metavar="DIR", help="session folder (default: runs/adapt/TASK-TIMESTAMP)")
     p.add_argument(
         "--resume", action="store_true", help="continue the session in --out after its last finished iteration"

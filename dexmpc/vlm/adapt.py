@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from dexmpc.cli.argtypes import SEED_LIMIT
 from dexmpc.cost.weights import ConfigError, CostConfig
 from dexmpc.models.scene import SceneOptions
 from dexmpc.planners.predictive_sampling import PlannerConfig
@@ -88,7 +89,6 @@ SUMMARY_FILE = "summary.json"
 STOP_FILE = "stop.json"
 RECORD_FILE = "record.json"
 PARTIAL_SUFFIX = ".partial"
-MAX_SEED = 2**32 - 1  # numpy's seeds are unsigned 32-bit
 # what a session that never started may leave behind (killed in iteration 1, or failed in its run)
 UNSTARTED_LEFTOVERS = ("iter_001" + PARTIAL_SUFFIX, SESSION_FILE + ".tmp")
 MAX_STORED_REPLY = 64 * 1024  # characters of one reply kept in the session folder
@@ -162,8 +162,8 @@ class AdaptSettings:
             )
         if self.iterations < 1:
             raise ConfigError(f"iterations must be >= 1 (got {self.iterations})")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
-            raise ConfigError(f"seed must be an integer from 0 to {MAX_SEED} (got {self.seed!r})")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < SEED_LIMIT:
+            raise ConfigError(f"seed must be an integer from 0 to {SEED_LIMIT - 1} (got {self.seed!r})")
         for name in ("run_seconds", "video_seconds"):
             value = getattr(self, name)
             if not math.isfinite(value) or value <= 0:
