@@ -255,8 +255,9 @@ def run_task(
 
     ``result`` = {"task", "metrics", "config": {"task", "task_options", "planner", "cost", "scene",
     "seed", "duration_s", "mode"}, "timing": {"wall_time_s", "realtime_factor", "median_plan_ms",
-    "planner_iterations"}, "video", "interrupted", "simulated_s"}, JSON-serialisable; plus
-    "video_error" (one line) when the video could not be written.
+    "planner_iterations"}, "video", "interrupted", "simulated_s", "environment": {"dexmpc", "mujoco",
+    "numpy", "python"} (environment_info)}, JSON-serialisable; plus "video_error" (one line) when the
+    video could not be written.
 
     Raises TaskError, ConfigError or ModelLoadError (one-line messages) for bad inputs,
     PlantDiverged when the plant's simulation keeps going unstable and EpisodeInterrupted on
@@ -388,6 +389,21 @@ def _timing(simulated: float, wall: float, plan_times: list[float], iterations: 
     }
 
 
+def environment_info() -> dict:
+    """The versions a run's metrics depend on: lock-step results are reproducible for a seed only
+    with the same MuJoCo (and numpy) as measured."""
+    import platform
+
+    import dexmpc
+
+    return {
+        "dexmpc": dexmpc.__version__,
+        "mujoco": mujoco.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+    }
+
+
 def _result(
     task: str,
     metrics: dict,
@@ -406,4 +422,5 @@ def _result(
         "video": str(video) if video is not None else None,
         "simulated_s": simulated,
         "interrupted": interrupted,
+        "environment": environment_info(),
     }
