@@ -16,13 +16,14 @@ from dexmpc.runtime.evaluate import (
     EpisodeSpec,
     parse_weights,
     plan_episodes,
+    plan_seeded_episodes,
     run_episodes,
     write_outputs,
 )
 from dexmpc.tasks.flipping import FlippingTask
 
 ROLLING = [f"rolling_{a}" for a in ("+x", "-x", "+y", "-y", "+z", "-z")]
-RUN_KEYS = {"task", "metrics", "config", "timing", "video", "simulated_s", "interrupted"}
+RUN_KEYS = {"task", "metrics", "config", "timing", "video", "simulated_s", "interrupted", "environment"}
 
 
 def one_error_line(err: str) -> str:
@@ -46,7 +47,12 @@ def fake_episode(spec: EpisodeSpec) -> dict:
     times = np.arange(3) / 30.0
     result = {
         "task": spec.task,
-        "metrics": {"rotational_velocity_rad_s": 1.0, "drops_per_minute": 0.0, "drops": 0.0, "duration_s": 0.1},
+        "metrics": {
+            "rotational_velocity_rad_s": 1.0 + spec.seed,
+            "drops_per_minute": 0.0,
+            "drops": 0.0,
+            "duration_s": 0.1,
+        },
         "config": {"task": spec.task, "task_options": {"axis": spec.axis}},
         "timing": {"wall_time_s": 0.01, "realtime_factor": 10.0, "median_plan_ms": 1.0, "planner_iterations": 3},
         "video": None,
@@ -204,3 +210,56 @@ def test_ctrl_c_keeps_the_finished_episodes(tmp_path):
     assert info["interrupted"] is True and info["episodes"]["slow_b"]["status"] == "not finished"
     assert (tmp_path / "rotation_rolling.png").is_file() and (tmp_path / "cost_terms_ok_a.png").is_file()
     assert "not finished" in paths["results.md"].read_text()
+
+
+# --- several seeds ----------------------------------------------------------------------------
+
+
+def test_eval_over_two_seeds_names_and_summarizes_each_seed(tmp_path):
+    out = tmp_path / "out"
+    assert main(["eval", "--tasks", "flipping", "--duration", "0.2", "--seeds", "0-1", "--out", str(out)]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert {name: entry["config"]["seed"] for name, entry in results.items()} == {"flipping@s0": 0, "flipping@s1": 1}
+    summary = json.loads((out / "summary.json").read_text())
+    flips = summary["episodes"]["flipping"]["metrics"]["flips_per_minute"]
+    assert flips["n"] == 2 and flips["values"] == {
+        "0": results["flipping@s0"]["metrics"]["flips_per_minute"],
+        "1": results["flipping@s1"]["metrics"]["flips_per_minute"],
+    }
+
+
+def test_one_seed_plans_exactly_the_single_seed_episodes():
+    assert plan_seeded_episodes(["rolling", "flipping"], [3], duration=1.0) == plan_episodes(
+        ["rolling", "flipping"], duration=1.0, seed=3
+    )
+
+
+def test_several_seeds_plan_each_episode_once_per_seed():
+    specs = plan_seeded_episodes(["flipping", "catching"], [0, 2], duration=1.0)
+    assert [(s.name, s.seed) for s in specs] == [
+        ("flipping@s0", 0),
+        ("flipping@s2", 2),
+        ("catching@s0", 0),
+        ("catching@s2", 2),
+    ]
+
+
+def test_seed_summary_and_its_results_section(tmp_path):
+    specs = plan_seeded_episodes(["rolling"], [0, 1, 2], duration=0.1)
+    outcome = run_episodes(specs, workers=2, episode_fn=fake_episode)  # omega = 1 + seed
+    settings = {"duration_text": "0.1 s", "seed": 0, "seeds": [0, 1, 2], "weights": {}, "workers": 2}
+    paths = write_outputs(tmp_path, outcome, settings, {})
+    summary = json.loads(paths["summary.json"].read_text())["episodes"]
+    omega = summary["rolling_+x"]["metrics"]["rotational_velocity_rad_s"]
+    assert (omega["mean"], omega["n"], omega["values"]) == (2.0, 3, {"0": 1.0, "1": 2.0, "2": 3.0})
+    # t(0.975, 2) = 4.3027 times the standard error 1 / sqrt(3)
+    assert (omega["ci95_low"], omega["ci95_high"]) == pytest.approx((2.0 - 2.48414, 2.0 + 2.48414), abs=1e-4)
+    md = paths["results.md"].read_text()
+    assert "| rolling_+x | rotational_velocity_rad_s | 2 | -0.4841 | 4.484 | 3 | 0.96 rad/s, no drops |" in md
+    wait_for_no_children()
+
+
+@pytest.mark.parametrize("seeds", ["-1", "1.5", "2-1", "a", "0,,1"])
+def test_eval_rejects_bad_seeds(seeds, capsys, tmp_path):
+    assert main(["eval", "--seeds", seeds, "--out", str(tmp_path / "out")]) == 2
+    assert "--seeds" in one_error_line(capsys.readouterr().err)

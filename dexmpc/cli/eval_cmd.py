@@ -1,9 +1,10 @@
 """`dexmpc eval`: run every task with its default (or given) weights and compare with the paper.
 
-    dexmpc eval [--tasks rolling,flipping,flipping_arm,catching] [--duration 600] [--seed 0]
+    dexmpc eval [--tasks rolling,flipping,flipping_arm,catching] [--duration 600] [--seeds 0 | 0-4 | 0,2,5]
                 [--out DIR] [--workers N] [--weights TASK=FILE ...] [--throws 100]
 
-Outputs in --out (see dexmpc.runtime.evaluate): results.json, eval.json, results.md and PNG plots.
+Outputs in --out (see dexmpc.runtime.evaluate): results.json, eval.json, results.md and PNG plots; with
+more than one seed also summary.json (each metric's mean and 95 % interval over the seeds).
 Ctrl-C stops the running episodes, writes the finished ones' results and exits with 130. Any
 failed episode: the others' results are still written, each failure is listed on one line and the
 exit status is 1.
@@ -53,7 +54,16 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         help=f"simulated seconds per episode (default: {DEFAULT_EVAL_DURATION_S:g}; "
         "catching: until all throws are done)",
     )
-    parser.add_argument("--seed", type=seed, default=0, help="random seed of every episode (default: 0)")
+    parser.add_argument(
+        "--seeds",
+        "--seed",
+        dest="seeds",
+        metavar="SEEDS",
+        type=_seeds,
+        default=[0],
+        help="seed(s) of every episode: N, A-B or a list like 0,2,5; with several, each episode runs once per "
+        "seed and each metric gets its mean and 95 %% interval over the seeds (default: 0)",
+    )
     parser.add_argument("--out", metavar="DIR", default=DEFAULT_OUT, help=f"output folder (default: {DEFAULT_OUT})")
     parser.add_argument(
         "--workers", metavar="N", type=integer(1), help="episodes at a time, one process each (default: CPU count)"
@@ -70,6 +80,20 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     return parser
 
 
+def _seeds(text: str) -> list[int]:
+    """--seeds: N, A-B or a list; each seed checked as every command checks one (`argtypes.seed`)."""
+    from dexmpc.runtime.over_seeds import parse_seeds
+
+    try:
+        return [seed(str(value)) for value in parse_seeds(text)]
+    except ValueError as exc:
+        try:
+            int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+        return [seed(text)]  # one integer out of range (e.g. -1): the message every command gives
+
+
 def run(args: argparse.Namespace, episode_fn=None) -> int:
     """The command; episode_fn: a stand-in for `run_episode` (see `run_episodes`)."""
     from dexmpc.runtime.episode import interrupts_held
@@ -78,7 +102,7 @@ def run(args: argparse.Namespace, episode_fn=None) -> int:
         machine_info,
         parse_tasks,
         parse_weights,
-        plan_episodes,
+        plan_seeded_episodes,
         prepare_out,
         run_episodes,
         write_outputs,
@@ -86,7 +110,7 @@ def run(args: argparse.Namespace, episode_fn=None) -> int:
 
     tasks = parse_tasks(args.tasks)
     weights = parse_weights(args.weights)
-    specs = plan_episodes(tasks, duration=args.duration, seed=args.seed, weights=weights, throws=args.throws)
+    specs = plan_seeded_episodes(tasks, args.seeds, duration=args.duration, weights=weights, throws=args.throws)
     out = prepare_out(args.out)
     workers = min(args.workers or os.cpu_count() or 1, len(specs))
     machine = machine_info()
@@ -94,7 +118,8 @@ def run(args: argparse.Namespace, episode_fn=None) -> int:
         "tasks": tasks,
         "duration_s": args.duration,
         "duration_text": duration_text(args.duration, tasks, args.throws),
-        "seed": args.seed,
+        "seed": args.seeds[0],
+        **({"seeds": args.seeds} if len(args.seeds) > 1 else {}),
         "throws": args.throws,
         "workers": workers,
         "weights": weights,

@@ -11,6 +11,9 @@ going when one fails. `write_outputs` writes, into the output folder:
   the end) and each episode's status, wall time and real-time factor;
 * ``results.md``: a table shaped like the paper's Table III, our numbers beside the paper's, then
   the episodes' timing and the machine;
+* ``summary.json`` (with more than one seed; episodes then named ``NAME@sSEED``): per episode, each
+  metric's mean over the seeds, 95 % interval, n and per-seed values (`dexmpc.runtime.over_seeds`),
+  also a section of results.md;
 * PNG plots: ``ball_height_<episode>.png`` (flipping tasks), ``rotation_rolling.png`` (all rolling
   axes) and ``cost_terms_<episode>.png`` (every finished episode).
 """
@@ -25,12 +28,13 @@ import time as wallclock
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from dexmpc.cost.weights import ConfigError, load_cost_config
+from dexmpc.runtime.over_seeds import SEED_SEPARATOR, seeded_name, summarize, summary_markdown
 from dexmpc.tasks.base import TaskError
 from dexmpc.tasks.registry import get_task_class
 
@@ -143,6 +147,15 @@ def plan_episodes(
         else:
             specs.append(EpisodeSpec(task, task, duration or DEFAULT_EVAL_DURATION_S, **common))
     return specs
+
+
+def plan_seeded_episodes(tasks: Sequence[str], seeds: Sequence[int], **options) -> list[EpisodeSpec]:
+    """`plan_episodes` for every seed. One seed: exactly its episodes, names unchanged; several: each
+    episode once per seed, named NAME@sSEED (``rolling_+x@s1``), an episode's seeds side by side."""
+    base = plan_episodes(tasks, seed=seeds[0], **options)
+    if len(seeds) == 1:
+        return base
+    return [replace(spec, name=seeded_name(spec.name, seed), seed=seed) for spec in base for seed in seeds]
 
 
 # --- one episode, in a worker ---------------------------------------------------------------
@@ -390,6 +403,11 @@ def _rolling_summary(entries: list[dict], total: int) -> str:
     return f"{speed:.2f} rad/s, {drops:.1f} drops/min (mean of {len(ok)}/{total} axes)"
 
 
+def _seeds_text(settings: Mapping) -> str:
+    seeds = settings.get("seeds") or [settings.get("seed")]
+    return f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {', '.join(map(str, seeds))} (episode NAME@sSEED)"
+
+
 def results_markdown(outcome: EvalOutcome, settings: Mapping, machine: Mapping, plots: Sequence[str]) -> str:
     names = [s.name for s in outcome.specs]
     tasks = list(dict.fromkeys(s.task for s in outcome.specs))
@@ -399,7 +417,7 @@ def results_markdown(outcome: EvalOutcome, settings: Mapping, machine: Mapping, 
     lines = [
         "# dexmpc eval: results beside the paper's Table III",
         "",
-        f"Simulated time per episode: {settings['duration_text']}; seed {settings['seed']}; our hand model; "
+        f"Simulated time per episode: {settings['duration_text']}; {_seeds_text(settings)}; our hand model; "
         "lock-step planning (each episode's planner iterations per 1/30 s control step are in the "
         "Episodes table); weights: the tasks' "
         "defaults (as `dexmpc run TASK` without --weights)"
@@ -477,6 +495,29 @@ def results_markdown(outcome: EvalOutcome, settings: Mapping, machine: Mapping, 
     return "\n".join(lines) + "\n"
 
 
+def seeds_summary(outcome: EvalOutcome) -> dict[str, dict]:
+    """Each episode's metrics over its seeds (`over_seeds.summarize`), by episode name without the
+    seed suffix."""
+    episodes: dict[str, list[tuple[int, dict | None]]] = {}
+    for spec in outcome.specs:
+        name = spec.name.rpartition(SEED_SEPARATOR)[0] or spec.name
+        episodes.setdefault(name, []).append((spec.seed, outcome.results.get(spec.name)))
+    return summarize(episodes)
+
+
+def _paper_sim(spec: EpisodeSpec) -> str:
+    """The paper's simulation figure for an episode (rolling: its axis)."""
+    if spec.task == "rolling" and spec.axis in PAPER_ROLLING_AXES:
+        return f"{PAPER_ROLLING_AXES[spec.axis]:.2f} rad/s, no drops"
+    return PAPER_TABLE.get(spec.task, ("", "-"))[1]
+
+
+def _with_seeds_section(markdown: str, outcome: EvalOutcome, summary: Mapping[str, dict], seeds: Sequence[int]) -> str:
+    paper = {spec.name.rpartition(SEED_SEPARATOR)[0]: _paper_sim(spec) for spec in outcome.specs}
+    section = summary_markdown(summary, seeds, lambda name: paper.get(name, "-"))
+    return markdown.replace("\n## Episodes\n", f"\n{section}\n## Episodes\n", 1)
+
+
 def write_plots(out: Path, outcome: EvalOutcome) -> list[str]:
     """The PNGs for the finished episodes; returns their file names."""
     from dexmpc.media.plots import plot_ball_height, plot_rotation, plot_term_costs
@@ -536,7 +577,8 @@ def prepare_out(out: str | Path) -> Path:
 
 
 def write_outputs(out: Path, outcome: EvalOutcome, settings: dict, machine: dict) -> dict[str, Path]:
-    """results.json, eval.json, results.md and the plots in `out`; returns the paths by kind."""
+    """results.json, eval.json, results.md and the plots in `out` (with more than one seed in
+    settings["seeds"], also summary.json and an over-seeds section in results.md); returns the paths by kind."""
     from dexmpc.runtime.episode import write_json, write_text_atomic
 
     machine = {**machine, "load_average_end": _load_average()}
@@ -564,7 +606,13 @@ def write_outputs(out: Path, outcome: EvalOutcome, settings: dict, machine: dict
         "plots": plots,
     }
     paths["eval.json"] = write_json(out / "eval.json", info)
-    paths["results.md"] = write_text_atomic(out / "results.md", results_markdown(outcome, settings, machine, plots))
+    text = results_markdown(outcome, settings, machine, plots)
+    seeds = settings.get("seeds") or []
+    if len(seeds) > 1:
+        summary = seeds_summary(outcome)
+        paths["summary.json"] = write_json(out / "summary.json", {"seeds": list(seeds), "episodes": summary})
+        text = _with_seeds_section(text, outcome, summary, seeds)
+    paths["results.md"] = write_text_atomic(out / "results.md", text)
     for name in plots:
         paths[name] = out / name
     return paths
