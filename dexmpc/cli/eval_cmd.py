@@ -20,6 +20,21 @@ from rich.console import Console
 from rich.table import Table
 
 from dexmpc.cli.argtypes import duration_seconds, integer, seed
+from dexmpc.runtime.episode import interrupts_held
+from dexmpc.runtime.evaluate import (
+    DEFAULT_EVAL_DURATION_S,
+    EVAL_TASKS,
+    duration_text,
+    machine_info,
+    parse_tasks,
+    parse_weights,
+    plan_seeded_episodes,
+    prepare_out,
+    run_episodes,
+    summary_cell,
+    write_outputs,
+)
+from dexmpc.runtime.over_seeds import parse_seeds
 
 PROG = "dexmpc"
 EXIT_FAILED = 1
@@ -28,8 +43,6 @@ DEFAULT_OUT = os.path.join("runs", "eval")
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    from dexmpc.runtime.evaluate import DEFAULT_EVAL_DURATION_S, EVAL_TASKS
-
     parser = subparsers.add_parser(
         "eval",
         help="run every task with its default weights and compare with the paper's Table III",
@@ -82,8 +95,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 
 def _seeds(text: str) -> list[int]:
     """--seeds: N, A-B or a list; each seed checked as every command checks one (`argtypes.seed`)."""
-    from dexmpc.runtime.over_seeds import parse_seeds
-
     try:
         return [seed(str(value)) for value in parse_seeds(text)]
     except ValueError as exc:
@@ -96,18 +107,6 @@ def _seeds(text: str) -> list[int]:
 
 def run(args: argparse.Namespace, episode_fn=None) -> int:
     """The command; episode_fn: a stand-in for `run_episode` (see `run_episodes`)."""
-    from dexmpc.runtime.episode import interrupts_held
-    from dexmpc.runtime.evaluate import (
-        duration_text,
-        machine_info,
-        parse_tasks,
-        parse_weights,
-        plan_seeded_episodes,
-        prepare_out,
-        run_episodes,
-        write_outputs,
-    )
-
     tasks = parse_tasks(args.tasks)
     weights = parse_weights(args.weights)
     specs = plan_seeded_episodes(tasks, args.seeds, duration=args.duration, weights=weights, throws=args.throws)
@@ -161,8 +160,6 @@ def run(args: argparse.Namespace, episode_fn=None) -> int:
 
 
 def _print_summary(outcome, paths: dict, console: Console) -> None:
-    from dexmpc.runtime.evaluate import summary_cell
-
     table = Table(title="dexmpc eval", header_style="bold")
     table.add_column("episode")
     table.add_column("result")

@@ -44,6 +44,7 @@ from dexmpc.cli.argtypes import (
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.official import ModelLoadError
 from dexmpc.planners.predictive_sampling import PlannerConfig
+from dexmpc.runtime.bench import bench_planner
 from dexmpc.runtime.closed_loop import PlantDiverged
 from dexmpc.runtime.episode import EpisodeInterrupted, check_output_path, interrupts_held, run_task, write_json
 from dexmpc.tasks.base import TaskError
@@ -415,8 +416,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_planner(args: argparse.Namespace) -> int:
-    from dexmpc.runtime.bench import bench_planner
-
     check_output_path(args.json, "JSON")
     with _status(Console(stderr=True), "benchmarking") as status:
         result = bench_planner(

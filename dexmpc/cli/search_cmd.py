@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import tomllib
 from pathlib import Path
 
 from rich.console import Console
@@ -19,6 +20,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from dexmpc.cli.argtypes import duration_seconds, integer, non_negative_seconds, seed
+from dexmpc.tasks.registry import get_task_class
+from dexmpc.tuning.search import SearchInterrupted, SearchSettings, run_search
+from dexmpc.tuning.space import default_space_path, load_space
 
 PROG = "dexmpc"
 EXIT_INTERRUPTED = 130
@@ -27,8 +31,6 @@ STRATEGIES = ("grid", "cmaes", "tpe", "random")
 
 def _task_option(text: str) -> tuple[str, object]:
     """KEY=VALUE, VALUE read as a TOML value (20 -> int, 0.5 -> float, anything else a string)."""
-    import tomllib
-
     key, sep, raw = text.partition("=")
     if not sep or not key.strip():
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE (got {text!r})")
@@ -134,10 +136,6 @@ def _best_text(p) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dexmpc.tasks.registry import get_task_class
-    from dexmpc.tuning.search import SearchInterrupted, SearchSettings, run_search
-    from dexmpc.tuning.space import default_space_path, load_space
-
     task_cls = get_task_class(args.task)  # the registry's error for an unknown task
     space_path = Path(args.space) if args.space else default_space_path(args.task)
     space = load_space(space_path, task_cls.default_cost, task=args.task)

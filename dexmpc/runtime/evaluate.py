@@ -34,9 +34,16 @@ from pathlib import Path
 import numpy as np
 
 from dexmpc.cost.weights import ConfigError, load_cost_config
+from dexmpc.media.plots import plot_ball_height, plot_rotation, plot_term_costs, rotation_angle, term_cost_series
+from dexmpc.models.scene import SceneOptions, build_scene
+from dexmpc.runtime.bench import machine_info as bench_machine_info
+from dexmpc.runtime.episode import check_output_path, run_task, write_json, write_text_atomic
 from dexmpc.runtime.over_seeds import SEED_SEPARATOR, seeded_name, summarize, summary_markdown
 from dexmpc.tasks.base import TaskError
+from dexmpc.tasks.flip_metrics import LEAVE_HEIGHT
+from dexmpc.tasks.flipping import FlippingTask
 from dexmpc.tasks.registry import get_task_class
+from dexmpc.tasks.rolling import AXES, DESIRED_SPEED, RollingTask
 
 EVAL_TASKS: tuple[str, ...] = ("rolling", "flipping", "flipping_arm", "catching")
 DEFAULT_EVAL_DURATION_S = 600.0
@@ -170,11 +177,6 @@ def episode_series(task: str, result: dict, log) -> dict:
     """What the plots need from an episode's log, as arrays: times, drop times, the per-term
     costs that are ever non-zero, and the ball's height (flipping tasks) or its rotation angle
     about the target axis (rolling)."""
-    from dexmpc.media.plots import rotation_angle, term_cost_series
-    from dexmpc.models.scene import SceneOptions, build_scene
-    from dexmpc.tasks.flipping import FlippingTask
-    from dexmpc.tasks.rolling import AXES, RollingTask
-
     cls = get_task_class(task)
     times = np.asarray(log.times, dtype=float)
     series: dict = {
@@ -199,8 +201,6 @@ def episode_series(task: str, result: dict, log) -> dict:
 
 def run_episode(spec: EpisodeSpec) -> dict:
     """Run one episode (single-threaded); {"result": the `run --json` object, "series": plot data}."""
-    from dexmpc.runtime.episode import run_task
-
     result, log = run_task(
         spec.task,
         axis=spec.axis,
@@ -343,8 +343,6 @@ def run_episodes(
 
 
 def machine_info() -> dict:
-    from dexmpc.runtime.bench import machine_info as bench_machine_info
-
     info = bench_machine_info(1)
     info["nthread_per_episode"] = info.pop("nthread")
     return info
@@ -520,9 +518,6 @@ def _with_seeds_section(markdown: str, outcome: EvalOutcome, summary: Mapping[st
 
 def write_plots(out: Path, outcome: EvalOutcome) -> list[str]:
     """The PNGs for the finished episodes; returns their file names."""
-    from dexmpc.media.plots import plot_ball_height, plot_rotation, plot_term_costs
-    from dexmpc.tasks.flip_metrics import LEAVE_HEIGHT
-
     written: list[str] = []
     rotation: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for spec in outcome.specs:
@@ -548,8 +543,6 @@ def write_plots(out: Path, outcome: EvalOutcome) -> list[str]:
         )
         written.append(path.name)
     if rotation:
-        from dexmpc.tasks.rolling import DESIRED_SPEED
-
         path = plot_rotation(
             out / "rotation_rolling.png",
             rotation,
@@ -562,8 +555,6 @@ def write_plots(out: Path, outcome: EvalOutcome) -> list[str]:
 
 def prepare_out(out: str | Path) -> Path:
     """Create the output folder and check it takes files (ConfigError if not), before any episode."""
-    from dexmpc.runtime.episode import check_output_path
-
     out = Path(out).expanduser()
     if out.exists() and not out.is_dir():
         raise ConfigError(f"cannot write results to {out}: it is a file")
@@ -579,8 +570,7 @@ def prepare_out(out: str | Path) -> Path:
 def write_outputs(out: Path, outcome: EvalOutcome, settings: dict, machine: dict) -> dict[str, Path]:
     """results.json, eval.json, results.md and the plots in `out` (with more than one seed in
     settings["seeds"], also summary.json and an over-seeds section in results.md); returns the paths by kind."""
-    from dexmpc.runtime.episode import write_json, write_text_atomic
-
+    """results.json, eval.json, results.md and the plots in `out`; returns the paths by kind."""
     machine = {**machine, "load_average_end": _load_average()}
     settings = {**settings, "wall_time_s": outcome.wall_time_s}
     ordered = {s.name: outcome.results[s.name] for s in outcome.specs if s.name in outcome.results}

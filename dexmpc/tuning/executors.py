@@ -25,7 +25,10 @@ from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import Any
 
-from dexmpc.cost.weights import ConfigError
+import dexmpc
+from dexmpc.cost.weights import ConfigError, CostConfig
+from dexmpc.runtime.episode import run_task
+from dexmpc.tuning.score import average_metrics, task_score
 
 EvalFn = Callable[[dict], dict]
 
@@ -61,10 +64,6 @@ def run_evaluation(request: dict) -> dict:
     """Run one weight combination: ``request`` = {"task", "axis", "duration", "seeds", "cost",
     "task_options"}; returns {"metrics" (averaged over seeds), "per_seed", "score", "wall_s",
     "cpu_s", "simulated_s"}. Raises on any failure (the executor records the reason)."""
-    from dexmpc.cost.weights import CostConfig
-    from dexmpc.runtime.episode import run_task
-    from dexmpc.tuning.score import average_metrics, task_score
-
     start, cpu_start = time.perf_counter(), time.process_time()
     cost = CostConfig.model_validate(request["cost"])
     per_seed = []
@@ -296,8 +295,6 @@ class RayExecutor:
         self._ray = ray
         self._owns_runtime = False
         if not ray.is_initialized():
-            import dexmpc
-
             runtime_env = {"py_modules": [str(Path(dexmpc.__file__).parent)], "env_vars": {"MUJOCO_GL": "egl"}}
             try:
                 ray.init(

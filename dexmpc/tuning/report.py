@@ -14,15 +14,16 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from dexmpc.cost.weights import TERM_NAMES, ConfigError
 from dexmpc.tuning.score import ScoreFormula
 from dexmpc.tuning.space import SearchSpace
+from dexmpc.tuning.trials import finished_trials
 
 
 def _rows(study: Any, space: SearchSpace, formula: ScoreFormula) -> tuple[list[dict], list[str]]:
     from optuna.trial import TrialState
-
-    from dexmpc.tuning.search import finished_trials
 
     trials = finished_trials(study)
     complete = sorted((t for t in trials if t.state == TrialState.COMPLETE), key=lambda t: (-t.value, t.number))
@@ -110,8 +111,6 @@ def _figure(width: float = 6.4, height: float = 4.8):
 def plot_scores(path: Path, study: Any, title: str) -> None:
     from optuna.trial import TrialState
 
-    from dexmpc.tuning.search import finished_trials
-
     trials = sorted((t for t in finished_trials(study) if t.state == TrialState.COMPLETE), key=lambda t: t.number)
     fig = _figure()
     ax = fig.add_subplot()
@@ -133,10 +132,7 @@ def plot_scores(path: Path, study: Any, title: str) -> None:
 
 
 def plot_heatmap(path: Path, study: Any, space: SearchSpace, title: str) -> None:
-    import numpy as np
     from optuna.trial import TrialState
-
-    from dexmpc.tuning.search import finished_trials
 
     (ax_y, ax_x) = space.axes  # rows: the first axis, columns: the second
     ys, xs = list(ax_y.values or ()), list(ax_x.values or ())
@@ -169,8 +165,6 @@ def plot_heatmap(path: Path, study: Any, space: SearchSpace, title: str) -> None
 def write_reports(study: Any, space: SearchSpace, settings: Any, out: Path, formula: ScoreFormula) -> dict[str, Path]:
     """Write every output into `out`; returns {name: path} of those written."""
     from optuna.trial import TrialState
-
-    from dexmpc.tuning.search import finished_trials
 
     rows, columns = _rows(study, space, formula)
     paths = {"csv": out / "ranked.csv", "md": out / "ranked.md"}

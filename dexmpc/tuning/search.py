@@ -18,6 +18,7 @@ failure, its reason are the trial's user attributes. The trial's value is the ta
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import socket
@@ -29,10 +30,14 @@ from pathlib import Path
 from typing import Any
 
 from dexmpc.cost.weights import ConfigError
-from dexmpc.tasks.registry import get_task_class
+from dexmpc.models.scene import SceneOptions, build_scene
+from dexmpc.runtime.episode import to_jsonable, write_json
+from dexmpc.tasks.registry import get_task_class, make_task
+from dexmpc.tuning import report
 from dexmpc.tuning.executors import EvalFn, LocalExecutor, RayExecutor, run_evaluation
 from dexmpc.tuning.score import score_formula
 from dexmpc.tuning.space import SearchSpace
+from dexmpc.tuning.trials import counts_as_finished, finished_trials, is_interrupted, params_key, superseded_numbers
 
 STRATEGIES = ("grid", "cmaes", "tpe", "random")
 DEFAULT_OPTIMISER_BUDGET = 30
@@ -159,8 +164,6 @@ def _distributions(optuna: Any, space: SearchSpace, strategy: str) -> dict:
 
 
 def _settings_record(settings: SearchSettings, task_described: dict) -> dict:
-    from dexmpc.runtime.episode import to_jsonable
-
     return to_jsonable(
         {
             "task": settings.task,
@@ -209,42 +212,6 @@ def _claim_driver(study: Any, study_name: str) -> dict:
     return me
 
 
-def _params_key(params: dict, names: list[str]) -> tuple | None:
-    try:
-        return tuple(float(params[n]) for n in names)
-    except (KeyError, TypeError, ValueError):
-        return None
-
-
-def _is_interrupted(trial: Any) -> bool:
-    return bool(trial.user_attrs.get("interrupted"))
-
-
-def _superseded(trials: list) -> set[int]:
-    """Numbers of failed trials whose weights were queued again (resume, --retry-failed)."""
-    return {int(t.user_attrs["requeued_from"]) for t in trials if "requeued_from" in t.user_attrs}
-
-
-def _counts(t: Any, superseded: set[int]) -> bool:
-    from optuna.trial import TrialState
-
-    if t.state == TrialState.COMPLETE:
-        return True
-    return (
-        t.state == TrialState.FAIL
-        and not _is_interrupted(t)
-        and not t.user_attrs.get("skipped")
-        and t.number not in superseded
-    )
-
-
-def finished_trials(study: Any) -> list:
-    """COMPLETE trials and FAIL trials that really failed (not interrupted, not queued again since)."""
-    trials = study.get_trials(deepcopy=False)
-    superseded = _superseded(trials)
-    return [t for t in trials if _counts(t, superseded)]
-
-
 def _mark_interrupted(study: Any, trial_id: int) -> None:
     from optuna.trial import TrialState
 
@@ -263,20 +230,20 @@ def _prepare_resume(study: Any, space: SearchSpace, retry_failed: bool) -> int:
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         _mark_interrupted(study, t._trial_id)  # its driver is gone (checked by _claim_driver)
     trials = study.get_trials(deepcopy=False)
-    superseded = _superseded(trials)
+    superseded = superseded_numbers(trials)
     covered: set = set()
     for t in trials:
         if t.state == TrialState.WAITING:
-            covered.add(_params_key(t.system_attrs.get("fixed_params", {}), names))
-        elif t.state == TrialState.COMPLETE or (_counts(t, superseded) and not retry_failed):
-            covered.add(_params_key(t.params, names))
+            covered.add(params_key(t.system_attrs.get("fixed_params", {}), names))
+        elif t.state == TrialState.COMPLETE or (counts_as_finished(t, superseded) and not retry_failed):
+            covered.add(params_key(t.params, names))
     queued = 0
     for t in trials:
         if t.state != TrialState.FAIL or t.number in superseded or t.user_attrs.get("skipped"):
             continue
-        if not (_is_interrupted(t) or retry_failed):
+        if not (is_interrupted(t) or retry_failed):
             continue
-        key = _params_key(t.params, names)
+        key = params_key(t.params, names)
         if key is None or key in covered:
             continue
         study.enqueue_trial(dict(t.params), user_attrs={"requeued_from": t.number})
@@ -318,7 +285,6 @@ def run_search(
     Raises ConfigError / TaskError for bad settings and SearchInterrupted (with the summary) on
     Ctrl-C, after failing the running evaluations as interrupted and writing the reports.
     """
-    from dexmpc.tuning import report
 
     task_cls = get_task_class(settings.task)  # the registry's error for unknown tasks
     score_formula(settings.task)
@@ -346,8 +312,6 @@ def run_search(
     if total < 1:
         raise ConfigError(f"budget must be >= 1 (got {total})")
     # a bad axis or option fails now, not in every worker; describe() is the canonical record
-    from dexmpc.models.scene import SceneOptions, build_scene
-    from dexmpc.tasks.registry import make_task
 
     task_described = make_task(settings.task, build_scene(SceneOptions()), base_cost, **options).describe()
 
@@ -393,7 +357,7 @@ def run_search(
     failed = sum(t.state == TrialState.FAIL for t in finished_trials(study))
     best_score, best_params, _ = _best(study)
     names = space.names
-    done_keys = {_params_key(t.params, names) for t in finished_trials(study)}
+    done_keys = {params_key(t.params, names) for t in finished_trials(study)}
     dists = _distributions(optuna, space, settings.strategy)
     request_base = {
         "task": settings.task,
@@ -439,9 +403,9 @@ def run_search(
             while len(running) < executor.capacity and finished + len(running) < total:
                 trial = study.ask(dists)
                 params = {n: float(trial.params[n]) for n in names}
-                key = _params_key(params, names)
+                key = params_key(params, names)
                 if settings.strategy == "grid" and (
-                    key in done_keys or key in {_params_key(t.params, names) for t in running.values()}
+                    key in done_keys or key in {params_key(t.params, names) for t in running.values()}
                 ):
                     # the sampler handed out a point already done (it should not): skip it
                     trial.set_user_attr("fail_reason", "duplicate grid point, skipped")
@@ -485,7 +449,7 @@ def run_search(
                     record["error"] = outcome.error
                     failed += 1
                 finished += 1
-                done_keys.add(_params_key(trial.params, names))
+                done_keys.add(params_key(trial.params, names))
                 ran.append(record)
                 progress(record)
             if time.time() - last_beat > HEARTBEAT_S:
@@ -509,7 +473,6 @@ def run_search(
     session_wall = time.perf_counter() - session_start
     outputs = report.write_reports(study, space, settings, out, score_formula(settings.task))
     summary = _summary(study, settings, start_info, ran, session_wall, outputs, interrupted)
-    from dexmpc.runtime.episode import write_json
 
     write_json(out / "search.json", summary)
     if interrupted:
@@ -519,13 +482,11 @@ def run_search(
 
 def _enqueue_missing_grid(study: Any, space: SearchSpace, done: set, running: dict, names: list[str]) -> bool:
     """Queue one grid point that is neither finished, running nor queued; False if there is none."""
-    import itertools
-
     from optuna.trial import TrialState
 
-    taken = set(done) | {_params_key(t.params, names) for t in running.values()}
+    taken = set(done) | {params_key(t.params, names) for t in running.values()}
     for t in study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
-        taken.add(_params_key(t.system_attrs.get("fixed_params", {}), names))
+        taken.add(params_key(t.system_attrs.get("fixed_params", {}), names))
     grid = space.grid()
     for combo in itertools.product(*(grid[n] for n in names)):
         if tuple(float(v) for v in combo) not in taken:

@@ -1,0 +1,38 @@
+"""Every dexmpc module imports on its own: an import cycle shows up as an ImportError for the
+module that starts it, whichever module a caller happens to import first."""
+
+import pkgutil
+import subprocess
+import sys
+
+import dexmpc
+from conftest import REPO_ROOT
+
+# In one fresh interpreter, each module is imported with no dexmpc module loaded before it
+# (third-party packages stay loaded: only the package's own import order matters for a cycle).
+IMPORT_EACH = """
+import importlib, sys
+failed = []
+for name in sys.argv[1:]:
+    for loaded in [m for m in sys.modules if m == "dexmpc" or m.startswith("dexmpc.")]:
+        del sys.modules[loaded]
+    try:
+        importlib.import_module(name)
+    except Exception as exc:
+        failed.append(f"{name}: {type(exc).__name__}: {exc}")
+print("\\n".join(failed))
+sys.exit(1 if failed else 0)
+"""
+
+
+def test_every_module_imports_first_in_a_fresh_interpreter():
+    modules = pkgutil.walk_packages(dexmpc.__path__, "dexmpc.")
+    names = ["dexmpc", *(m.name for m in modules if not m.name.endswith("__main__"))]  # __main__ runs the CLI
+    done = subprocess.run(
+        [sys.executable, "-c", IMPORT_EACH, *names],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr[-2000:]
