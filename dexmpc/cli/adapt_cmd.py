@@ -21,12 +21,12 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from dexmpc.cli import PROG
 from dexmpc.cli.argtypes import SEED_LIMIT, integer, number, seed
 from dexmpc.cost.weights import ConfigError
 from dexmpc.runtime.episode import EpisodeInterrupted
 from dexmpc.tasks.registry import task_names
 
-PROG = "dexmpc"
 EXIT_PROVIDER = 1
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130

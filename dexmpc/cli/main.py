@@ -31,7 +31,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from dexmpc.cli import adapt_cmd, eval_cmd, search_cmd
+from dexmpc.cli import PROG, adapt_cmd, eval_cmd, search_cmd
 from dexmpc.cli.argtypes import (
     duration_seconds,
     fraction,
@@ -50,8 +50,8 @@ from dexmpc.runtime.episode import EpisodeInterrupted, check_output_path, interr
 from dexmpc.tasks.base import TaskError
 from dexmpc.tasks.registry import task_names
 from dexmpc.tasks.registry import task_options as accepted_task_options
+from dexmpc.text import one_line
 
-PROG = "dexmpc"
 EXIT_FAILED = 1
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
@@ -225,12 +225,8 @@ def build_parser() -> argparse.ArgumentParser:
 # --- output ---------------------------------------------------------------------------------
 
 
-def _one_line(text: object) -> str:
-    return " ".join(str(text).split())
-
-
 def _error(message: object) -> None:
-    print(f"{PROG}: error: {_one_line(message)}", file=sys.stderr)
+    print(f"{PROG}: error: {one_line(message)}", file=sys.stderr)
 
 
 @contextmanager
@@ -239,7 +235,7 @@ def _one_line_warnings() -> Iterator[None]:
     previous = warnings.showwarning
 
     def show(message, category, filename, lineno, file=None, line=None) -> None:
-        print(f"{PROG}: warning: {_one_line(message)}", file=sys.stderr)
+        print(f"{PROG}: warning: {one_line(message)}", file=sys.stderr)
 
     warnings.showwarning = show
     try:

@@ -44,6 +44,7 @@ from dexmpc.tasks.flip_metrics import LEAVE_HEIGHT
 from dexmpc.tasks.flipping import FlippingTask
 from dexmpc.tasks.registry import get_task_class
 from dexmpc.tasks.rolling import AXES, DESIRED_SPEED, RollingTask
+from dexmpc.text import one_line
 
 EVAL_TASKS: tuple[str, ...] = ("rolling", "flipping", "flipping_arm", "catching")
 DEFAULT_EVAL_DURATION_S = 600.0
@@ -232,12 +233,8 @@ class EvalOutcome:
         return [name for name, r in self.results.items() if "error" in r]
 
 
-def _one_line(text: object) -> str:
-    return " ".join(str(text).split())
-
-
 def _failure(spec: EpisodeSpec, exc: BaseException) -> dict:
-    message = _one_line(exc) or "no message"
+    message = one_line(exc) or "no message"
     return {"task": spec.task, "episode": spec.name, "error": f"{type(exc).__name__}: {message}"[:500]}
 
 
@@ -293,7 +290,7 @@ def _run_round(
                     if not isolated:  # which episode crashed is unknown: all in flight fail alike
                         left.append(spec)
                         continue
-                    entry = _failure(spec, RuntimeError(f"the worker process died ({_one_line(exc)})"))
+                    entry = _failure(spec, RuntimeError(f"the worker process died ({one_line(exc)})"))
                 except Exception as exc:
                     entry = _failure(spec, exc)
                 else:
@@ -386,7 +383,7 @@ def summary_cell(entry: Mapping | None) -> str:
     if entry is None:
         return "not finished"
     if "error" in entry:
-        return "failed: " + _one_line(entry["error"])[:120].replace("|", "/")
+        return "failed: " + one_line(entry["error"])[:120].replace("|", "/")
     return _ours(entry.get("task", ""), entry.get("metrics") or {}) + (
         " (interrupted)" if entry.get("interrupted") else ""
     )
@@ -466,7 +463,7 @@ def results_markdown(outcome: EvalOutcome, settings: Mapping, machine: Mapping, 
         if entry is None:
             lines.append(f"| {name} | not finished | - | - | - | - | - |")
         elif "error" in entry:
-            error = _one_line(entry["error"])[:200].replace("|", "/")
+            error = one_line(entry["error"])[:200].replace("|", "/")
             lines.append(f"| {name} | failed: {error} | - | - | - | - | - |")
         else:
             timing = entry.get("timing") or {}

@@ -28,6 +28,7 @@ from typing import Any
 import dexmpc
 from dexmpc.cost.weights import ConfigError, CostConfig
 from dexmpc.runtime.episode import run_task
+from dexmpc.text import one_line
 from dexmpc.tuning.score import average_metrics, task_score
 
 EvalFn = Callable[[dict], dict]
@@ -42,10 +43,6 @@ class Outcome:
     wall_s: float = 0.0
 
 
-def _one_line(text: object) -> str:
-    return " ".join(str(text).split())
-
-
 def describe_exception(exc: BaseException) -> str:
     """``Type: message (at file:line)``, one line, for a failed evaluation's reason."""
     where = ""
@@ -53,7 +50,7 @@ def describe_exception(exc: BaseException) -> str:
     if frames:
         last = frames[-1]
         where = f" (at {Path(last.filename).name}:{last.lineno})"
-    message = _one_line(exc) or "no message"
+    message = one_line(exc) or "no message"
     return f"{type(exc).__name__}: {message}{where}"[:500]
 
 
@@ -305,7 +302,7 @@ class RayExecutor:
                     configure_logging=False,
                 )
             except (ConnectionError, RuntimeError, ValueError) as exc:
-                raise ConfigError(f"cannot connect to the Ray cluster at {address!r}: {_one_line(exc)}") from None
+                raise ConfigError(f"cannot connect to the Ray cluster at {address!r}: {one_line(exc)}") from None
             self._owns_runtime = True
         self.timeout = timeout
         self._remote = ray.remote(num_cpus=1, max_retries=0)(fn)
@@ -342,7 +339,7 @@ class RayExecutor:
                 cause = exc.cause if getattr(exc, "cause", None) is not None else exc
                 out.append(Outcome(key, False, error=describe_exception(cause), wall_s=now - started))
             except ray.exceptions.RayError as exc:
-                reason = f"Ray worker failed: {type(exc).__name__}: {_one_line(exc)}"[:500]
+                reason = f"Ray worker failed: {type(exc).__name__}: {one_line(exc)}"[:500]
                 out.append(Outcome(key, False, error=reason, wall_s=now - started))
         if self.timeout:
             for ref, (key, started) in list(self._refs.items()):

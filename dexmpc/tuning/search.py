@@ -33,6 +33,7 @@ from dexmpc.cost.weights import ConfigError
 from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.runtime.episode import to_jsonable, write_json
 from dexmpc.tasks.registry import get_task_class, make_task
+from dexmpc.text import one_line
 from dexmpc.tuning import report
 from dexmpc.tuning.executors import EvalFn, LocalExecutor, RayExecutor, run_evaluation
 from dexmpc.tuning.score import score_formula
@@ -101,10 +102,6 @@ def _optuna():
     return optuna
 
 
-def _one_line(text: object) -> str:
-    return " ".join(str(text).split())
-
-
 def default_storage(out: Path) -> str:
     return f"sqlite:///{out.expanduser().resolve() / 'search.db'}"
 
@@ -121,7 +118,7 @@ def _make_storage(optuna: Any, url: str) -> Any:
     try:
         return optuna.storages.RDBStorage(url, **kwargs)
     except Exception as exc:  # bad URL, missing driver, unreachable server
-        raise ConfigError(f"cannot open the search storage {url!r}: {_one_line(exc)}") from None
+        raise ConfigError(f"cannot open the search storage {url!r}: {one_line(exc)}") from None
 
 
 def _make_sampler(optuna: Any, settings: SearchSettings, n_existing: int) -> Any:
