@@ -8,6 +8,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from pathlib import Path
 
+import mujoco
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -20,6 +21,16 @@ def one_error_line(err: str) -> str:
     assert len(lines) == 1, err
     assert lines[0].startswith("dexmpc: error: "), err
     return lines[0]
+
+
+@pytest.fixture(scope="session")
+def offscreen_rendering() -> None:
+    """Skips the test when MuJoCo cannot render offscreen here (no EGL/OpenGL driver)."""
+    model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='1'/></worldbody></mujoco>")
+    try:
+        mujoco.Renderer(model, height=32, width=32).close()
+    except Exception as exc:
+        pytest.skip(f"offscreen rendering unavailable (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}): {exc}")
 
 
 @pytest.fixture(scope="session")

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import one_error_line
 
 from dexmpc.cli.main import _join_dashed_values, build_parser, main
 from dexmpc.cost.weights import ConfigError
@@ -25,15 +26,8 @@ CONFIG_KEYS = {"task", "task_options", "planner", "cost", "scene", "seed", "dura
 TIMING_KEYS = {"wall_time_s", "realtime_factor", "median_plan_ms", "planner_iterations"}
 
 
-def one_error_line(err: str) -> str:
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("dexmpc: error: "), err
-    return lines[0]
-
-
-def run_cli(subprocess_argv: list[str], **kwargs) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(REPO), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+def run_cli(subprocess_argv: list[str], env: dict | None = None, **kwargs) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(REPO), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), **(env or {})}
     code = "from dexmpc.cli.main import main; raise SystemExit(main())"
     return subprocess.run(
         [sys.executable, "-c", code, *subprocess_argv],
@@ -89,15 +83,37 @@ def test_weights_file_applies(tmp_path):
     assert cost["hold_ball"] == RollingTask.defaults_for(axis="-y")[0].weights.hold_ball  # untouched default
 
 
-def test_video_and_viewer_without_display(tmp_path, monkeypatch, capsys):
+def warning_lines(err: str) -> list[str]:
+    return [line for line in err.splitlines() if line.startswith("dexmpc: warning: ")]
+
+
+def test_viewer_without_display_warns_and_the_run_goes_on(tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    out = tmp_path / "run.json"
+    assert main(["run", "rolling", "--duration", "0.3", "--viewer", "--json", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert any("viewer disabled: no display" in line for line in warning_lines(err)), err
+    assert out.is_file()
+
+
+def test_video_is_written_without_a_display(tmp_path, monkeypatch, capsys, offscreen_rendering):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     video = tmp_path / "run.mp4"
-    assert main(["run", "rolling", "--duration", "0.3", "--video", str(video), "--viewer"]) == 0
-    err = capsys.readouterr().err
-    warnings = [line for line in err.splitlines() if line.startswith("dexmpc: warning: ")]
-    assert any("viewer disabled" in line for line in warnings), err
-    assert video.is_file() or any("video disabled" in line for line in warnings), err
+    assert main(["run", "rolling", "--duration", "0.3", "--video", str(video)]) == 0
+    assert video.stat().st_size > 0, capsys.readouterr().err
+
+
+def test_video_without_opengl_warns_and_the_run_goes_on(tmp_path):
+    # A real failure: EGL loads, but libglvnd finds no vendor driver (as in test_video).
+    no_gl = {"MUJOCO_GL": "egl", "__EGL_VENDOR_LIBRARY_FILENAMES": str(tmp_path / "no_such_vendor.json")}
+    video, out = tmp_path / "run.mp4", tmp_path / "run.json"
+    done = run_cli(["run", "rolling", "--duration", "0.3", "--video", str(video), "--json", str(out)], env=no_gl)
+    assert done.returncode == 0, done.stderr
+    assert any("video disabled: no OpenGL context" in line for line in warning_lines(done.stderr)), done.stderr
+    assert not video.exists()
+    assert out.is_file()
 
 
 def test_ctrl_c_writes_partial_json(tmp_path, monkeypatch, capsys):

@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import one_error_line
 
 from dexmpc.cli.main import main
 from dexmpc.runtime.evaluate import (
@@ -24,13 +25,6 @@ from dexmpc.tasks.flipping import FlippingTask
 
 ROLLING = [f"rolling_{a}" for a in ("+x", "-x", "+y", "-y", "+z", "-z")]
 RUN_KEYS = {"task", "metrics", "config", "timing", "video", "simulated_s", "interrupted", "environment"}
-
-
-def one_error_line(err: str) -> str:
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("dexmpc: error: "), err
-    return lines[0]
 
 
 # --- stand-ins for run_episode, run in spawned workers (module level: picklable) ----------------

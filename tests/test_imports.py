@@ -5,8 +5,9 @@ import pkgutil
 import subprocess
 import sys
 
-import dexmpc
 from conftest import REPO_ROOT
+
+import dexmpc
 
 # In one fresh interpreter, each module is imported with no dexmpc module loaded before it
 # (third-party packages stay loaded: only the package's own import order matters for a cycle).

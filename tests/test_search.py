@@ -13,6 +13,7 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
+from conftest import one_error_line
 from search_fakes import crash_on_80, fake_eval, raise_on_5, sleep_forever
 
 from dexmpc.cli.main import main
@@ -27,13 +28,6 @@ optuna = pytest.importorskip("optuna")
 
 REPO = Path(__file__).resolve().parents[1]
 TASKS = ("rolling", "flipping", "flipping_arm", "catching")
-
-
-def one_error_line(err: str) -> str:
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("dexmpc: error: "), err
-    return lines[0]
 
 
 def write_space(path: Path, text: str) -> Path:
