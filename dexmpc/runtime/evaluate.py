@@ -2,7 +2,7 @@
 
 `plan_episodes` turns the task list into episodes (rolling: one per axis, named ``rolling_+x`` ...
 ``rolling_-z``; every other task: one episode named after it). `run_episodes` runs them in worker
-processes (a spawn-context ProcessPoolExecutor; each episode single-threaded, nthread=1) and keeps
+processes (a `dexmpc.runtime.pool.WorkerPool`; each episode single-threaded, nthread=1) and keeps
 going when one fails. `write_outputs` writes, into the output folder:
 
 * ``results.json``: {episode name: the object ``dexmpc run --json`` writes}; a failed episode maps
@@ -21,13 +21,9 @@ going when one fails. `write_outputs` writes, into the output folder:
 from __future__ import annotations
 
 import math
-import multiprocessing as mp
 import os
-import signal
 import time as wallclock
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -39,6 +35,7 @@ from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.runtime.bench import machine_info as bench_machine_info
 from dexmpc.runtime.episode import check_output_path, run_task, write_json, write_text_atomic
 from dexmpc.runtime.over_seeds import SEED_SEPARATOR, seeded_name, summarize, summary_markdown
+from dexmpc.runtime.pool import WorkerPool
 from dexmpc.tasks.base import TaskError
 from dexmpc.tasks.flip_metrics import LEAVE_HEIGHT
 from dexmpc.tasks.flipping import FlippingTask
@@ -169,11 +166,6 @@ def plan_seeded_episodes(tasks: Sequence[str], seeds: Sequence[int], **options) 
 # --- one episode, in a worker ---------------------------------------------------------------
 
 
-def _worker_init() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
-    os.environ.setdefault("MUJOCO_GL", "egl")
-
-
 def episode_series(task: str, result: dict, log) -> dict:
     """What the plots need from an episode's log, as arrays: times, drop times, the per-term
     costs that are ever non-zero, and the ball's height (flipping tasks) or its rotation angle
@@ -233,83 +225,13 @@ class EvalOutcome:
         return [name for name, r in self.results.items() if "error" in r]
 
 
-def _failure(spec: EpisodeSpec, exc: BaseException) -> dict:
-    message = one_line(exc) or "no message"
-    return {"task": spec.task, "episode": spec.name, "error": f"{type(exc).__name__}: {message}"[:500]}
+def _error_text(exc: BaseException) -> str:
+    """A failed episode's reason (in its worker): ``Type: message``, one line."""
+    return f"{type(exc).__name__}: {one_line(exc) or 'no message'}"[:500]
 
 
-def _kill_workers(pool: ProcessPoolExecutor) -> None:
-    # the executor has no public way to stop a running task: end its worker processes
-    for process in list((getattr(pool, "_processes", None) or {}).values()):
-        if process.is_alive():
-            process.terminate()
-
-
-def _run_round(
-    specs: Sequence[EpisodeSpec],
-    workers: int,
-    outcome: EvalOutcome,
-    on_done: DoneCallback | None,
-    isolated: bool,
-    episode_fn: EpisodeFn,
-) -> list[EpisodeSpec]:
-    """Run `specs`, `workers` at a time: in one shared pool, or (isolated) each in a pool of its own
-    so that a crash is that episode's alone. Returns the specs a dead worker left undone in the
-    shared pool (the crashed one, those running beside it and those not yet started)."""
-    ctx = mp.get_context("spawn")
-    queue = list(specs)
-    futures: dict[Future, tuple[EpisodeSpec, ProcessPoolExecutor]] = {}
-    shared: ProcessPoolExecutor | None = None
-    left: list[EpisodeSpec] = []
-
-    def new_pool(size: int) -> ProcessPoolExecutor:
-        return ProcessPoolExecutor(max_workers=size, mp_context=ctx, initializer=_worker_init)
-
-    def submit() -> None:
-        nonlocal shared
-        while queue and len(futures) < workers and not left:
-            spec = queue.pop(0)
-            if isolated:
-                pool = new_pool(1)
-            else:
-                shared = shared or new_pool(workers)
-                pool = shared
-            futures[pool.submit(episode_fn, spec)] = (spec, pool)
-
-    try:
-        submit()
-        while futures:
-            done, _ = wait(list(futures), return_when=FIRST_COMPLETED)
-            for future in done:
-                spec, pool = futures.pop(future)
-                if isolated:
-                    pool.shutdown(wait=False)
-                try:
-                    reply = future.result()
-                except BrokenProcessPool as exc:
-                    if not isolated:  # which episode crashed is unknown: all in flight fail alike
-                        left.append(spec)
-                        continue
-                    entry = _failure(spec, RuntimeError(f"the worker process died ({one_line(exc)})"))
-                except Exception as exc:
-                    entry = _failure(spec, exc)
-                else:
-                    entry = reply["result"]
-                    outcome.series[spec.name] = reply["series"]
-                outcome.results[spec.name] = entry
-                if on_done is not None:
-                    on_done(spec.name, entry, len(outcome.results), len(outcome.specs))
-            submit()
-        return left + queue
-    except BaseException:
-        for _spec, pool in futures.values():
-            _kill_workers(pool)
-        raise
-    finally:
-        for _spec, pool in futures.values():
-            pool.shutdown(wait=False, cancel_futures=True)
-        if shared is not None:
-            shared.shutdown(wait=False, cancel_futures=True)
+def _failure(spec: EpisodeSpec, error: str) -> dict:
+    return {"task": spec.task, "episode": spec.name, "error": error}
 
 
 def run_episodes(
@@ -318,20 +240,38 @@ def run_episodes(
     on_done: DoneCallback | None = None,
     episode_fn: EpisodeFn | None = None,
 ) -> EvalOutcome:
-    """Run every episode, `workers` at a time (default: CPU count). A failing episode is recorded
-    with its error and the others go on; on Ctrl-C the running ones are stopped and the outcome
-    (``interrupted`` True) holds the finished ones. episode_fn: a picklable module-level stand-in
-    for `run_episode` (tests)."""
+    """Run every episode, `workers` at a time (default: CPU count), each in a worker process of a
+    `WorkerPool`. A failing episode, or one whose worker dies, is recorded with its error and the
+    others go on; on Ctrl-C the running ones are stopped and the outcome (``interrupted`` True)
+    holds the finished ones. episode_fn: a picklable module-level stand-in for `run_episode` (tests)."""
     episode_fn = episode_fn or run_episode
     workers = max(1, int(workers or os.cpu_count() or 1))
     outcome = EvalOutcome(list(specs))
     start = wallclock.perf_counter()
+    queue = list(enumerate(specs))
+    pool: WorkerPool | None = None
     try:
-        pending = _run_round(specs, min(workers, max(1, len(specs))), outcome, on_done, False, episode_fn)
-        if pending:  # a worker died and broke the shared pool: rerun those, one process each
-            _run_round(pending, min(workers, len(pending)), outcome, on_done, True, episode_fn)
+        pool = WorkerPool(episode_fn, min(workers, max(1, len(specs))), describe=_error_text)
+        while queue or pool.in_flight:
+            while queue and pool.in_flight < pool.capacity:
+                pool.submit(*queue.pop(0))
+            for done in pool.poll(1.0):
+                spec = specs[done.key]
+                if done.ok:
+                    entry = done.result["result"]
+                    outcome.series[spec.name] = done.result["series"]
+                elif done.crash:
+                    entry = _failure(spec, f"RuntimeError: the worker process died ({done.crash})")
+                else:
+                    entry = _failure(spec, done.error or "no message")
+                outcome.results[spec.name] = entry
+                if on_done is not None:
+                    on_done(spec.name, entry, len(outcome.results), len(outcome.specs))
     except KeyboardInterrupt:
         outcome.interrupted = True
+    finally:
+        if pool is not None:
+            pool.shutdown()  # kills the workers still running (Ctrl-C)
     outcome.wall_time_s = wallclock.perf_counter() - start
     return outcome
 
