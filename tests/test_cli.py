@@ -16,6 +16,7 @@ from dexmpc.cost.weights import ConfigError
 from dexmpc.models.scene import build_scene
 from dexmpc.runtime.closed_loop import ClosedLoop
 from dexmpc.runtime.episode import run_task
+from dexmpc.runtime.spec import RunSpec
 from dexmpc.tasks.base import TaskError
 from dexmpc.tasks.registry import TASKS, make_task
 from dexmpc.tasks.rolling import RollingTask
@@ -67,7 +68,7 @@ def test_run_writes_json(tmp_path, capsys):
 
 
 def test_run_task_returns_log_and_plain_json():
-    result, log = run_task("rolling", axis="+x", duration=0.3, seed=0)
+    result, log = run_task(RunSpec("rolling", axis="+x", duration=0.3, seed=0))
     json.dumps(result, allow_nan=False)  # plain types only
     assert len(log.times) == 9 and len(log.sensordata) == 9
     assert result["config"]["task_options"]["axis"] == "+x"
@@ -309,4 +310,4 @@ def test_shared_actuators_flag_names_the_actuators_of_the_shared_draw(task, valu
 
 def test_bad_planner_override_is_a_config_error():
     with pytest.raises(ConfigError, match="bad planner setting num_samples"):
-        run_task("rolling", axis="-y", duration=0.1, seed=0, planner={"num_samples": 0})
+        run_task(RunSpec("rolling", axis="-y", duration=0.1, seed=0, planner={"num_samples": 0}))

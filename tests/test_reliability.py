@@ -25,7 +25,8 @@ from dexmpc.cost.weights import TERM_NAMES, ConfigError, CostConfig, load_cost_c
 from dexmpc.models.official import OFFICIAL_ACTUATORS
 from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.runtime.closed_loop import ClosedLoop
-from dexmpc.runtime.episode import planner_settings, write_json
+from dexmpc.runtime.episode import planner_settings
+from dexmpc.runtime.outputs import write_json
 from dexmpc.tasks.base import TaskError
 from dexmpc.tasks.rolling import RollingTask
 

@@ -13,6 +13,7 @@ import pytest
 from dexmpc.cli.main import main
 from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.runtime.episode import run_task
+from dexmpc.runtime.spec import RunSpec
 from dexmpc.tasks.base import TaskError
 from dexmpc.tasks.catching import GRAVITY, CatchingTask, ThrowDistribution, sample_throw, wilson_interval
 from dexmpc.tasks.flip_metrics import LAND_HEIGHT, LEAVE_HEIGHT, count_flips, flip_metrics
@@ -274,7 +275,7 @@ TASK_CASES = [
 
 @pytest.mark.parametrize(("task", "options", "keys"), TASK_CASES)
 def test_short_closed_loop(task, options, keys):
-    result, log = run_task(task, axis=None, duration=0.3, seed=0, nthread=1, task_options=options or None)
+    result, log = run_task(RunSpec(task, axis=None, duration=0.3, seed=0, nthread=1, task_options=options or {}))
     json.dumps(result, allow_nan=False)
     assert keys <= set(result["metrics"])
     assert result["metrics"]["duration_s"] == pytest.approx(0.3)
@@ -285,7 +286,7 @@ def test_short_closed_loop(task, options, keys):
 
 def test_catching_runs_until_its_throws_are_done(monkeypatch):
     monkeypatch.setattr(CatchingTask, "max_duration", property(lambda self: 0.2))
-    result, log = run_task("catching", axis=None, duration=None, seed=0, nthread=1, task_options={"throws": 2})
+    result, log = run_task(RunSpec("catching", axis=None, duration=None, seed=0, nthread=1, task_options={"throws": 2}))
     assert result["config"]["duration_s"] == pytest.approx(0.2)
     assert result["config"]["task_options"]["throws"] == 2
     assert len(log.times) == 6 and result["timing"]["planner_iterations"] == 6
@@ -299,7 +300,7 @@ def test_a_task_that_stops_early_reports_the_time_it_ran(monkeypatch):
         return "stop" if calls[0] >= 3 else "continue"
 
     monkeypatch.setattr(CatchingTask, "after_control_step", stop_after_three)
-    result, log = run_task("catching", axis=None, duration=1.0, seed=0, nthread=1, task_options={"throws": 1})
+    result, log = run_task(RunSpec("catching", axis=None, duration=1.0, seed=0, nthread=1, task_options={"throws": 1}))
     assert len(log.times) == 3
     assert result["simulated_s"] == pytest.approx(0.1)
     assert result["metrics"]["duration_s"] == pytest.approx(0.1)
@@ -407,12 +408,12 @@ def test_a_run_uses_its_axis_defaults_and_a_weights_file_merges_over_them(tmp_pa
 
     axis, tuned = next(iter(AXIS_TUNING.items()))
     weights, sigma = tuned.weights, tuned.sigma
-    result, _ = run_task("rolling", axis=axis, duration=0.1, seed=0, nthread=1)
+    result, _ = run_task(RunSpec("rolling", axis=axis, duration=0.1, seed=0, nthread=1))
     assert result["config"]["planner"]["sigma"] == sigma
     assert result["config"]["cost"]["weights"]["in_hand"] == list(weights.in_hand)
     path = tmp_path / "w.toml"
     path.write_text("orientation = 3.0\n")
-    result, _ = run_task("rolling", axis=axis, duration=0.1, seed=0, nthread=1, weights_path=str(path))
+    result, _ = run_task(RunSpec("rolling", axis=axis, duration=0.1, seed=0, nthread=1, weights_path=str(path)))
     assert result["config"]["cost"]["weights"]["orientation"] == 3.0
     assert result["config"]["cost"]["weights"]["in_hand"] == list(weights.in_hand)  # kept from the axis
     assert result["config"]["planner"]["sigma"] == sigma

@@ -6,7 +6,7 @@ import argparse
 import math
 from collections.abc import Callable
 
-from dexmpc.runtime.episode import MAX_DURATION_S
+from dexmpc.runtime.spec import MAX_DURATION_S
 
 
 def _float(text: str) -> float:

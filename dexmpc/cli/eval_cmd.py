@@ -21,7 +21,6 @@ from rich.table import Table
 
 from dexmpc.cli import PROG
 from dexmpc.cli.argtypes import duration_seconds, integer, seed
-from dexmpc.runtime.episode import interrupts_held
 from dexmpc.runtime.evaluate import (
     DEFAULT_EVAL_DURATION_S,
     EVAL_TASKS,
@@ -35,6 +34,7 @@ from dexmpc.runtime.evaluate import (
     summary_cell,
     write_outputs,
 )
+from dexmpc.runtime.outputs import interrupts_held
 from dexmpc.runtime.over_seeds import parse_seeds
 
 EXIT_FAILED = 1

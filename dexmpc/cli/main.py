@@ -46,7 +46,9 @@ from dexmpc.models.official import ModelLoadError
 from dexmpc.planners.predictive_sampling import PlannerConfig
 from dexmpc.runtime.bench import bench_planner
 from dexmpc.runtime.closed_loop import PlantDiverged
-from dexmpc.runtime.episode import EpisodeInterrupted, check_output_path, interrupts_held, run_task, write_json
+from dexmpc.runtime.episode import EpisodeInterrupted, run_task
+from dexmpc.runtime.outputs import check_output_path, interrupts_held, write_json
+from dexmpc.runtime.spec import RunSpec
 from dexmpc.tasks.base import TaskError
 from dexmpc.tasks.registry import task_names
 from dexmpc.tasks.registry import task_options as accepted_task_options
@@ -360,6 +362,21 @@ def _cmd_run(args: argparse.Namespace) -> int:
     model = args.model or ("official" if args.model_path else "ours")
     options = _run_task_options(args)
     check_output_path(args.json, "JSON")
+    spec = RunSpec(
+        args.task,
+        axis=args.axis,
+        duration=args.duration,
+        seed=args.seed,
+        model=model,
+        model_path=args.model_path,
+        weights_path=args.weights,
+        task_options=options,
+        planner=_planner_overrides(args),
+        realtime=args.realtime,
+        nthread=args.nthread,
+        viewer=args.viewer,
+        video_path=args.video,
+    )
     stderr = Console(stderr=True)
     progress = Progress(
         TextColumn("[bold]{task.description}"),
@@ -374,22 +391,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     with progress:
         bar = progress.add_task(args.task, total=args.duration or 0.0)  # catching: its max_duration, below
         try:
-            result, _log = run_task(
-                args.task,
-                axis=args.axis,
-                duration=args.duration,
-                seed=args.seed,
-                model=model,
-                model_path=args.model_path,
-                weights_path=args.weights,
-                realtime=args.realtime,
-                video_path=args.video,
-                viewer=args.viewer,
-                nthread=args.nthread,
-                on_progress=lambda t, total: progress.update(bar, completed=t, total=total),
-                task_options=options,
-                planner=_planner_overrides(args),
-            )
+            result, _log = run_task(spec, on_progress=lambda t, total: progress.update(bar, completed=t, total=total))
         except EpisodeInterrupted as stop:
             result, interrupted = stop.result, True
     if interrupted:

@@ -25,6 +25,7 @@ from dexmpc.planners.predictive_sampling import PlannerConfig, PredictiveSamplin
 from dexmpc.planners.rollout_backend import RolloutBackend, get_state
 from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop
 from dexmpc.runtime.episode import run_task
+from dexmpc.runtime.spec import RunSpec
 from dexmpc.tasks.registry import make_task
 
 K_MAX = 4096  # PlannerConfig's upper bound on num_samples
@@ -208,7 +209,7 @@ def bench_planner(
     lockstep = None
     if rtf_duration > 0:
         say(f"lock-step rolling task for {rtf_duration:g} s")
-        result, _ = run_task("rolling", axis="-y", duration=rtf_duration, seed=0, nthread=nthread)
+        result, _ = run_task(RunSpec("rolling", axis="-y", duration=rtf_duration, seed=0, nthread=nthread))
         lockstep = {"duration_s": rtf_duration, **result["timing"], "metrics": result["metrics"]}
     info["load_average_end"] = machine_info(bench.nthread)["load_average"]
     return {

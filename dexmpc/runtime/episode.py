@@ -1,6 +1,8 @@
 """One episode of a task, end to end: scene, weights, closed loop, optional video/viewer, result.
 
-`run_task` returns ``(result, log)``: ``result`` is a JSON-serialisable dict (see `run_task`) and
+`run_task(spec)` runs a `RunSpec` (dexmpc.runtime.spec) in steps: `prepare` (cost, scene, task,
+planner config and the config the JSON records), `_Media` (video, kept frames, viewer), the closed
+loop, then the result. It returns ``(result, log)``: ``result`` is a JSON-serialisable dict (see `run_task`) and
 ``log`` the `EpisodeLog` (plant sensors and per-term costs at every control step) for plotting.
 If the run is interrupted (Ctrl-C), it raises `EpisodeInterrupted`, which carries the same pair
 for the part that ran (``result["interrupted"]`` is True there).
@@ -8,34 +10,29 @@ for the part that ran (``result["interrupted"]`` is True there).
 
 from __future__ import annotations
 
-import json
-import math
 import os
-import signal
+import platform
 import sys
-import tempfile
-import threading
 import time as wallclock
 import warnings
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
-from dataclasses import asdict, is_dataclass
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import mujoco
 import numpy as np
-from pydantic import BaseModel, ValidationError
+from pydantic import ValidationError
 
-from dexmpc.cost.weights import ConfigError, CostConfig, load_cost_config, validation_message
+import dexmpc
+from dexmpc.cost.weights import ConfigError, load_cost_config, validation_message
 from dexmpc.models.scene import Scene, SceneOptions, build_scene
 from dexmpc.planners.predictive_sampling import PlannerConfig
 from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop
+from dexmpc.runtime.outputs import interrupts_held, to_jsonable
+from dexmpc.runtime.spec import DEFAULT_DURATION_S, RunSpec
 from dexmpc.tasks.base import EpisodeLog
 from dexmpc.tasks.registry import get_task_class, make_task
-
-DEFAULT_DURATION_S = 120.0  # simulated seconds when neither the caller nor the task says
-MAX_DURATION_S = 24 * 3600.0  # simulated seconds; longer is a typo, not an experiment
 
 # on_progress(simulated seconds so far, total simulated seconds)
 ProgressCallback = Callable[[float, float], None]
@@ -48,93 +45,6 @@ class EpisodeInterrupted(Exception):  # not an error: the user stopped the run
         super().__init__("episode interrupted")
         self.result = result
         self.log = log
-
-
-def to_jsonable(obj: Any) -> Any:
-    """Plain JSON types: tuples/arrays -> lists, numpy scalars -> float/int, NaN/inf -> None."""
-    if isinstance(obj, BaseModel):
-        obj = obj.model_dump()
-    elif is_dataclass(obj) and not isinstance(obj, type):
-        obj = asdict(obj)
-    if isinstance(obj, dict):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple | np.ndarray):
-        return [to_jsonable(v) for v in (obj.tolist() if isinstance(obj, np.ndarray) else obj)]
-    if isinstance(obj, bool | np.bool_):
-        return bool(obj)
-    if isinstance(obj, int | np.integer):
-        return int(obj)
-    if isinstance(obj, float | np.floating):
-        value = float(obj)
-        return value if math.isfinite(value) else None
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
-
-
-def write_text_atomic(path: str | Path, text: str) -> Path:
-    """Write `text` to `path` (``~`` expanded) through a temporary file in the same folder renamed
-    over it, so a reader never sees half a file; ConfigError (one line) if it cannot be written."""
-    path = Path(path).expanduser()
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise ConfigError(f"cannot write {path}: {exc.strerror or exc}") from None
-    except BaseException:  # Ctrl-C half-way: no temporary file left behind
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
-
-
-def write_json(path: str | Path, data: dict) -> Path:
-    """Write `data` (made JSON-safe) to `path`, indented and atomically; ConfigError if it cannot be."""
-    return write_text_atomic(path, json.dumps(to_jsonable(data), indent=2, allow_nan=False) + "\n")
-
-
-def check_output_path(path: str | Path | None, what: str, suffixes: tuple[str, ...] = ()) -> None:
-    """Fail before a long run, not after it, when an output cannot be written: its folder missing
-    or not writable (a temporary file is tried there), the path a folder, or (with `suffixes`)
-    a name without one of those extensions. ConfigError with a one-line message."""
-    if path is None:
-        return
-    target = Path(path).expanduser()
-    if suffixes and target.suffix.lower() not in suffixes:
-        raise ConfigError(f"cannot write {what} {path}: the name must end in {' or '.join(suffixes)}")
-    if target.is_dir():
-        raise ConfigError(f"cannot write {what} {path}: it is a folder")
-    parent = target.resolve().parent
-    if not parent.is_dir():
-        raise ConfigError(f"cannot write {what} {path}: folder {parent} does not exist")
-    try:
-        fd, probe = tempfile.mkstemp(dir=parent, prefix=".dexmpc-write-check-")
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        raise ConfigError(f"cannot write {what} {path}: folder {parent} is not writable ({exc.strerror})") from None
-    if target.exists() and not os.access(target, os.W_OK):
-        raise ConfigError(f"cannot write {what} {path}: the file is not writable")
-
-
-@contextmanager
-def interrupts_held() -> Iterator[list[int]]:
-    """Hold Ctrl-C and SIGTERM while result files are being finished, so a second Ctrl-C cannot
-    leave a half-written file; yields the signals that came meanwhile (the caller is stopping
-    anyway, or its result is complete). Only the main thread can; elsewhere nothing is held."""
-    held: list[int] = []
-    if threading.current_thread() is not threading.main_thread():
-        yield held
-        return
-    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-    for sig in previous:
-        signal.signal(sig, lambda signum, _frame: held.append(signum))
-    try:
-        yield held
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
 
 
 def scene_config(scene: Scene) -> dict:
@@ -211,172 +121,149 @@ def planner_settings(base: PlannerConfig, overrides: dict | None, model: mujoco.
         raise ConfigError(f"bad planner setting {validation_message(exc)}") from None
 
 
-def run_task(
-    task_name: str,
-    *,
-    axis: str | None,
-    duration: float | None,
-    seed: int,
-    model: str = "ours",
-    model_path: str | None = None,
-    weights_path: str | Path | None = None,
-    realtime: bool = False,
-    video_path: str | Path | None = None,
-    viewer: bool = False,
-    nthread: int | None = None,
-    on_progress: ProgressCallback | None = None,
-    cost: CostConfig | None = None,
-    keep_frames: int = 0,
-    video_size: tuple[int, int] = (640, 480),
-    task_options: dict | None = None,
-    record_from_s: float = 0.0,
-    video_fps: int = 30,
-    planner: dict | None = None,
-) -> tuple[dict, EpisodeLog]:
-    """Run `task_name` for `duration` simulated seconds; return ``(result, log)``.
+@dataclass
+class _Prepared:
+    """A run's scene, task and planner, built from its RunSpec, and the config its JSON records."""
 
-    duration: simulated seconds; None: the task's ``max_duration`` (catching: time enough for all
-      its throws; the run ends when they are done), or DEFAULT_DURATION_S for tasks without one.
-    axis: the task's ``axis`` option (None: the task's default; tasks without an axis reject it).
-    weights_path: a weights TOML merged over the task's default cost.
-    realtime: planner in a thread on the wall clock instead of one iteration per control step.
-    video_path: an MP4 of the "side" camera, one frame per control step (30 fps).
-    viewer: also show the plant in a passive MuJoCo viewer, if one can open.
-    cost: a validated cost config to use instead of the task default (wins over weights_path).
-    keep_frames: keep the last N rendered frames in ``log.frames`` (for a vision model); renders
-      even without video_path.
-    video_size: (width, height) of rendered frames.
-    task_options: extra keyword options for the task (e.g. {"throws": 100}).
-    record_from_s: render (video and kept frames) only from this simulated time on; the seconds
-      spent rendering are ``result["timing"]["render_s"]``.
-    video_fps: frames per second rendered (video and kept frames); a divisor of the 30 Hz control rate.
-    planner: PlannerConfig fields that override the task's planner defaults (e.g. {"sigma": 0.2}).
-        shared_noise_actuators may name actuators ("index_mcp,index_pip", a list, or "all").
+    scene: Scene
+    task: Any
+    planner: PlannerConfig
+    duration: float
+    config: dict
+
+
+def prepare(spec: RunSpec) -> _Prepared:
+    """Cost, scene, task and planner config for `spec` (TaskError, ConfigError or ModelLoadError,
+    one line, for bad options, weights or models)."""
+    cls = get_task_class(spec.task)
+    options = spec.options
+    cost = spec.cost
+    if cost is None:
+        default_cost = cls.defaults_for(**options)[0]
+        cost = load_cost_config(spec.weights_path, default_cost) if spec.weights_path else default_cost
+    scene = build_scene(SceneOptions(hand=spec.model, model_path=spec.model_path, **cls.scene_overrides))  # type: ignore[arg-type]
+    task = make_task(spec.task, scene, cost, **options)
+    duration = spec.duration
+    if duration is None:
+        duration = float(getattr(task, "max_duration", DEFAULT_DURATION_S))
+    planner_config = planner_settings(task.planner_defaults, spec.planner, scene.model)
+    config = {
+        "task": spec.task,
+        "task_options": task.describe(),
+        "planner": planner_config.model_dump(),
+        "cost": task.cost.model_dump(),
+        "scene": scene_config(scene),
+        "seed": int(spec.seed),
+        "duration_s": float(duration),
+        "mode": "realtime" if spec.realtime else "lockstep",
+    }
+    return _Prepared(scene, task, planner_config, float(duration), config)
+
+
+class _Media:
+    """The run's optional video recorder (and kept frames) and viewer, fed once per control step."""
+
+    def __init__(self, spec: RunSpec, model: mujoco.MjModel, plant: mujoco.MjData) -> None:
+        self.record_from_s = spec.record_from_s
+        self.render_every = round(CONTROL_HZ) // spec.video_fps
+        self.render_s = 0.0
+        self._recorded_steps = 0
+        self.recorder = None
+        if spec.renders:
+            from dexmpc.media.video import VideoRecorder  # deferred: imageio and a GL context
+
+            width, height = spec.video_size
+            self.recorder = VideoRecorder(
+                model,
+                spec.video_path,
+                camera="side",
+                width=width,
+                height=height,
+                fps=spec.video_fps,
+                keep_frames=spec.keep_frames,
+            )
+            if not self.recorder.available:
+                self.recorder.close()
+                self.recorder = None
+        self.viewer = open_viewer(model, plant) if spec.viewer else None
+        self.frames: list = []
+        self.video: Path | None = None
+        self.error: str | None = None
+
+    def step(self, data: mujoco.MjData) -> None:
+        if self.recorder is not None and data.time >= self.record_from_s - 1e-9:
+            if self._recorded_steps % self.render_every == 0:
+                t0 = wallclock.perf_counter()
+                self.recorder.capture(data)
+                self.render_s += wallclock.perf_counter() - t0
+            self._recorded_steps += 1
+        if self.viewer is not None:
+            if self.viewer.is_running():
+                self.viewer.sync()
+            else:  # the user closed the window: go on without it
+                self.viewer = None
+
+    def close(self) -> None:
+        """Finish the video (kept frames, file or error) and close the viewer."""
+        if self.recorder is not None:
+            self.frames = list(self.recorder.frames)
+            self.video = self.recorder.close()
+            self.error = self.recorder.error
+        if self.viewer is not None:
+            self.viewer.close()
+
+
+def run_task(spec: RunSpec, *, on_progress: ProgressCallback | None = None) -> tuple[dict, EpisodeLog]:
+    """Run `spec` (see `RunSpec`); return ``(result, log)``. on_progress(simulated s, total s).
 
     ``result`` = {"task", "metrics", "config": {"task", "task_options", "planner", "cost", "scene",
     "seed", "duration_s", "mode"}, "timing": {"wall_time_s", "realtime_factor", "median_plan_ms",
-    "planner_iterations"}, "video", "interrupted", "simulated_s", "environment": {"dexmpc", "mujoco",
-    "numpy", "python"} (environment_info)}, JSON-serialisable; plus "video_error" (one line) when the
-    video could not be written.
+    "planner_iterations", "render_s"}, "video", "interrupted", "simulated_s", "environment": {"dexmpc",
+    "mujoco", "numpy", "python"} (environment_info)}, JSON-serialisable; plus "video_error" (one line)
+    when the video could not be written.
 
     Raises TaskError, ConfigError or ModelLoadError (one-line messages) for bad inputs,
     PlantDiverged when the plant's simulation keeps going unstable and EpisodeInterrupted on
     Ctrl-C (or SIGTERM, see the CLI).
     """
-    cls = get_task_class(task_name)  # bad names fail before anything is built
-    if duration is not None and (not isinstance(duration, int | float) or not math.isfinite(duration) or duration <= 0):
-        raise ConfigError(f"duration must be a positive, finite number of seconds (got {duration})")
-    if duration is not None and duration > MAX_DURATION_S:
-        raise ConfigError(f"duration must be at most {MAX_DURATION_S:g} s (24 h simulated; got {duration:g})")
-    if model != "official" and model_path:
-        raise ConfigError("a model path is only used with the official model (--model official)")
-    from dexmpc.media.video import VIDEO_SUFFIXES  # light: imageio, no renderer yet
-
-    check_output_path(video_path, "video", VIDEO_SUFFIXES)
-    video_path = Path(video_path).expanduser() if video_path is not None else None
-    if not isinstance(video_fps, int) or video_fps <= 0 or round(CONTROL_HZ) % video_fps:
-        raise ConfigError(f"video fps must divide the {CONTROL_HZ:g} Hz control rate (got {video_fps})")
-    options = dict(task_options or {})
-    if axis is not None:
-        options["axis"] = axis
-    if cost is None:
-        default_cost = cls.defaults_for(**options)[0]
-        cost = load_cost_config(weights_path, default_cost) if weights_path else default_cost
-
-    scene = build_scene(SceneOptions(hand=model, model_path=model_path, **cls.scene_overrides))  # type: ignore[arg-type]
-    task = make_task(task_name, scene, cost, **options)
-    if duration is None:
-        duration = float(getattr(task, "max_duration", DEFAULT_DURATION_S))
-    planner_config = planner_settings(task.planner_defaults, planner, scene.model)
-    config = {
-        "task": task_name,
-        "task_options": task.describe(),
-        "planner": planner_config.model_dump(),
-        "cost": task.cost.model_dump(),
-        "scene": scene_config(scene),
-        "seed": int(seed),
-        "duration_s": float(duration),
-        "mode": "realtime" if realtime else "lockstep",
-    }
-
-    loop = ClosedLoop(task, planner_config, seed=seed, nthread=nthread)
-    recorder = None
-    handle = None
-    if video_path is not None or keep_frames > 0:
-        from dexmpc.media.video import VideoRecorder
-
-        width, height = video_size
-        recorder = VideoRecorder(
-            scene.model,
-            video_path,
-            camera="side",
-            width=width,
-            height=height,
-            fps=video_fps,
-            keep_frames=keep_frames,
-        )
-        if not recorder.available:
-            recorder.close()
-            recorder = None
-    if viewer:
-        handle = open_viewer(scene.model, loop.plant)
-
-    render_s = [0.0]
-    render_every = round(CONTROL_HZ) // video_fps
-    recorded_steps = [0]
+    run = prepare(spec)
+    loop = ClosedLoop(run.task, run.planner, seed=spec.seed, nthread=spec.nthread)
+    media = _Media(spec, run.scene.model, loop.plant)
+    duration = run.duration
 
     def on_step(data: mujoco.MjData, _t: float) -> None:
-        nonlocal handle
-        if recorder is not None and data.time >= record_from_s - 1e-9:
-            if recorded_steps[0] % render_every == 0:
-                t0 = wallclock.perf_counter()
-                recorder.capture(data)
-                render_s[0] += wallclock.perf_counter() - t0
-            recorded_steps[0] += 1
-        if handle is not None:
-            if handle.is_running():
-                handle.sync()
-            else:  # the user closed the window: go on without it
-                handle = None
+        media.step(data)
         if on_progress is not None:
             on_progress(min(float(data.time), duration), duration)
 
     start = wallclock.perf_counter()
     episode = None
     try:
-        run = loop.run_realtime if realtime else loop.run_lockstep
-        episode = run(duration, on_step=on_step)
+        run_loop = loop.run_realtime if spec.realtime else loop.run_lockstep
+        episode = run_loop(duration, on_step=on_step)
     except KeyboardInterrupt:
         pass  # report the part that ran, below
     finally:
         wall = wallclock.perf_counter() - start
         with interrupts_held():
-            frames = list(recorder.frames) if recorder is not None else []
-            video = recorder.close() if recorder is not None else None
-            video_error = recorder.error if recorder is not None else None
-            if handle is not None:
-                handle.close()
+            media.close()
             loop.close()
 
     if episode is None:
         elapsed = float(loop.plant.time)
         metrics = loop.episode_metrics(elapsed) if loop.log.times else {}
         # a real-time run's count died with the loop
-        timing = _timing(elapsed, wall, [], None if realtime else loop.lockstep_iterations)
-        result = _result(task_name, metrics, config, timing, video, elapsed, interrupted=True)
-        if video_error:
-            result["video_error"] = video_error
-        loop.log.frames = frames
+        timing = _timing(elapsed, wall, [], None if spec.realtime else loop.lockstep_iterations)
+        result = _result(spec.task, metrics, run.config, timing, media, elapsed, interrupted=True)
+        loop.log.frames = media.frames
         raise EpisodeInterrupted(to_jsonable(result), loop.log)
     simulated = float(duration)
     if len(episode.log.times) < round(duration * CONTROL_HZ):  # the task ended the episode early
         simulated = float(loop.plant.time)
     timing = _timing(simulated, episode.wall_time_s, episode.plan_times_s, episode.planner_iterations)
-    timing["render_s"] = render_s[0]
-    result = _result(task_name, episode.metrics, config, timing, video, simulated, interrupted=False)
-    if video_error:  # the run itself is fine: its result is kept, the caller reports this
-        result["video_error"] = video_error
-    episode.log.frames = frames
+    timing["render_s"] = media.render_s
+    result = _result(spec.task, episode.metrics, run.config, timing, media, simulated, interrupted=False)
+    episode.log.frames = media.frames
     return to_jsonable(result), episode.log
 
 
@@ -392,10 +279,6 @@ def _timing(simulated: float, wall: float, plan_times: list[float], iterations: 
 def environment_info() -> dict:
     """The versions a run's metrics depend on: lock-step results are reproducible for a seed only
     with the same MuJoCo (and numpy) as measured."""
-    import platform
-
-    import dexmpc
-
     return {
         "dexmpc": dexmpc.__version__,
         "mujoco": mujoco.__version__,
@@ -409,18 +292,21 @@ def _result(
     metrics: dict,
     config: dict,
     timing: dict,
-    video: Path | None,
+    media: _Media,
     simulated: float,
     *,
     interrupted: bool,
 ) -> dict:
-    return {
+    result = {
         "task": task,
         "metrics": metrics,
         "config": config,
         "timing": timing,
-        "video": str(video) if video is not None else None,
+        "video": str(media.video) if media.video is not None else None,
         "simulated_s": simulated,
         "interrupted": interrupted,
         "environment": environment_info(),
     }
+    if media.error:  # the run itself is fine: its result is kept, the caller reports this
+        result["video_error"] = media.error
+    return result

@@ -33,9 +33,11 @@ from dexmpc.cost.weights import ConfigError, load_cost_config
 from dexmpc.media.plots import plot_ball_height, plot_rotation, plot_term_costs, rotation_angle, term_cost_series
 from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.runtime.bench import machine_info as bench_machine_info
-from dexmpc.runtime.episode import check_output_path, run_task, write_json, write_text_atomic
+from dexmpc.runtime.episode import run_task
+from dexmpc.runtime.outputs import check_output_path, write_json, write_text_atomic
 from dexmpc.runtime.over_seeds import SEED_SEPARATOR, seeded_name, summarize, summary_markdown
 from dexmpc.runtime.pool import WorkerPool
+from dexmpc.runtime.spec import RunSpec
 from dexmpc.tasks.base import TaskError
 from dexmpc.tasks.flip_metrics import LEAVE_HEIGHT
 from dexmpc.tasks.flipping import FlippingTask
@@ -194,15 +196,16 @@ def episode_series(task: str, result: dict, log) -> dict:
 
 def run_episode(spec: EpisodeSpec) -> dict:
     """Run one episode (single-threaded); {"result": the `run --json` object, "series": plot data}."""
-    result, log = run_task(
+    run = RunSpec(
         spec.task,
         axis=spec.axis,
         duration=spec.duration,
         seed=spec.seed,
         weights_path=spec.weights_path,
         nthread=1,
-        task_options=dict(spec.task_options) or None,
+        task_options=spec.task_options,
     )
+    result, log = run_task(run)
     return {"result": result, "series": episode_series(spec.task, result, log)}
 
 

@@ -13,6 +13,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from dexmpc.tasks.catching import wilson_interval
+
 SEED_SEPARATOR = "@s"  # episode names with more than one seed: rolling_+x@s1
 POOLED_RATES: dict[str, tuple[str, str]] = {"catch_success_rate": ("catches", "throws")}  # rate: (successes, trials)
 MAX_SEEDS = 1000
@@ -81,8 +83,6 @@ def mean_ci95(values: Sequence[float]) -> dict:
 
 def pooled_rate(successes: Sequence[float], trials: Sequence[float]) -> dict:
     """Successes over trials pooled across seeds with the Wilson interval catching uses."""
-    from dexmpc.tasks.catching import wilson_interval
-
     k, n = round(sum(successes)), round(sum(trials))
     low, high = wilson_interval(k, n)
     return {"mean": k / n if n else 0.0, "ci95_low": low, "ci95_high": high, "n": n}

@@ -23,6 +23,7 @@ import dexmpc
 from dexmpc.cost.weights import ConfigError, CostConfig
 from dexmpc.runtime.episode import run_task
 from dexmpc.runtime.pool import Outcome, WorkerPool, describe_exception
+from dexmpc.runtime.spec import RunSpec
 from dexmpc.text import one_line
 from dexmpc.tuning.score import average_metrics, task_score
 
@@ -37,15 +38,16 @@ def run_evaluation(request: dict) -> dict:
     cost = CostConfig.model_validate(request["cost"])
     per_seed = []
     for seed in range(int(request.get("seeds", 1))):
-        result, _log = run_task(
+        spec = RunSpec(
             request["task"],
             axis=request.get("axis"),
             duration=float(request["duration"]),
             seed=seed,
             nthread=1,
             cost=cost,
-            task_options=request.get("task_options") or None,
+            task_options=request.get("task_options") or {},
         )
+        result, _log = run_task(spec)
         per_seed.append(result["metrics"])
     metrics = average_metrics(per_seed)
     return {

@@ -31,7 +31,7 @@ from typing import Any
 
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.scene import SceneOptions, build_scene
-from dexmpc.runtime.episode import to_jsonable, write_json
+from dexmpc.runtime.outputs import to_jsonable, write_json
 from dexmpc.tasks.registry import get_task_class, make_task
 from dexmpc.text import one_line
 from dexmpc.tuning import report

@@ -53,6 +53,7 @@ from dexmpc.cost.weights import ConfigError, CostConfig
 from dexmpc.models.scene import SceneOptions
 from dexmpc.planners.predictive_sampling import PlannerConfig
 from dexmpc.runtime.episode import run_task, to_jsonable
+from dexmpc.runtime.spec import RunSpec
 from dexmpc.tasks.registry import get_task_class
 from dexmpc.vlm.providers import Completion, ImagePart, Provider, ProviderError, Request, redact
 from dexmpc.vlm.schema import (
@@ -619,7 +620,7 @@ class Adaptation:
         cost = merged_cost(weights, self.prompts.base_cost)
         keep = math.ceil(s.video_seconds * s.video_fps) + 1
         start = time.perf_counter()
-        result, log = run_task(
+        spec = RunSpec(
             s.task,
             axis=s.axis,
             duration=s.run_seconds,
@@ -633,6 +634,7 @@ class Adaptation:
             nthread=s.nthread,
             task_options=dict(s.task_options),
         )
+        result, log = run_task(spec)
         total = time.perf_counter() - start
         render = float(result["timing"].get("render_s") or 0.0)
         loop_wall = float(result["timing"]["wall_time_s"])

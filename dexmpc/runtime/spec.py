@@ -1,0 +1,96 @@
+"""What one run is: `RunSpec`, built (and validated) once by whoever starts a run -- the `run`
+command, an eval episode, a search evaluation, a VLM adaptation round, the benchmark -- and
+handed to `run_task`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from dexmpc.cost.weights import ConfigError, CostConfig
+from dexmpc.runtime.closed_loop import CONTROL_HZ
+from dexmpc.runtime.outputs import check_output_path
+from dexmpc.tasks.registry import get_task_class
+
+DEFAULT_DURATION_S = 120.0  # simulated seconds when neither the caller nor the task says
+MAX_DURATION_S = 24 * 3600.0  # simulated seconds; longer is a typo, not an experiment
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of `task`; construction validates it (TaskError / ConfigError, one line) and checks
+    the video output can be written, so a bad spec fails before anything is built.
+
+    axis: the task's ``axis`` option (None: the task's default; tasks without an axis reject it).
+    duration: simulated seconds; None: the task's ``max_duration`` (catching: time enough for all
+      its throws; the run ends when they are done), or DEFAULT_DURATION_S for tasks without one.
+    model / model_path: the hand model, "ours" or "official" (model_path: the official MJCF).
+    weights_path: a weights TOML merged over the task's default cost.
+    cost: a validated cost config to use instead of the task default (wins over weights_path).
+    task_options: extra keyword options for the task (e.g. {"throws": 100}); axis goes in `axis`.
+    planner: PlannerConfig fields that override the task's planner defaults (e.g. {"sigma": 0.2});
+      shared_noise_actuators may name actuators ("index_mcp,index_pip", a list, or "all").
+    realtime: planner in a thread on the wall clock instead of one iteration per control step.
+    nthread: rollout threads (None: CPU count).
+    viewer: also show the plant in a passive MuJoCo viewer, if one can open.
+    video_path: an MP4 of the "side" camera, `video_fps` frames per simulated second.
+    keep_frames: keep the last N rendered frames in ``log.frames`` (for a vision model); renders
+      even without video_path.
+    video_size: (width, height) of rendered frames.
+    video_fps: frames per second rendered (video and kept frames); a divisor of the 30 Hz control rate.
+    record_from_s: render (video and kept frames) only from this simulated time on.
+    """
+
+    task: str
+    axis: str | None = None
+    duration: float | None = None
+    seed: int = 0
+    model: Literal["ours", "official"] = "ours"
+    model_path: str | None = None
+    weights_path: str | Path | None = None
+    cost: CostConfig | None = None
+    task_options: dict[str, Any] = field(default_factory=dict)
+    planner: dict[str, Any] = field(default_factory=dict)
+    realtime: bool = False
+    nthread: int | None = None
+    viewer: bool = False
+    video_path: Path | None = None
+    keep_frames: int = 0
+    video_size: tuple[int, int] = (640, 480)
+    video_fps: int = 30
+    record_from_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        get_task_class(self.task)  # bad names fail before anything is built
+        duration = self.duration
+        if duration is not None and (
+            not isinstance(duration, int | float) or not math.isfinite(duration) or duration <= 0
+        ):
+            raise ConfigError(f"duration must be a positive, finite number of seconds (got {duration})")
+        if duration is not None and duration > MAX_DURATION_S:
+            raise ConfigError(f"duration must be at most {MAX_DURATION_S:g} s (24 h simulated; got {duration:g})")
+        if self.model != "official" and self.model_path:
+            raise ConfigError("a model path is only used with the official model (--model official)")
+        from dexmpc.media.video import VIDEO_SUFFIXES  # deferred: imageio, only when a spec is built
+
+        check_output_path(self.video_path, "video", VIDEO_SUFFIXES)
+        if not isinstance(self.video_fps, int) or self.video_fps <= 0 or round(CONTROL_HZ) % self.video_fps:
+            raise ConfigError(f"video fps must divide the {CONTROL_HZ:g} Hz control rate (got {self.video_fps})")
+        # own copies: the caller's dicts and paths can change without changing this spec
+        object.__setattr__(self, "task_options", dict(self.task_options or {}))
+        object.__setattr__(self, "planner", dict(self.planner or {}))
+        if self.video_path is not None:
+            object.__setattr__(self, "video_path", Path(self.video_path).expanduser())
+        object.__setattr__(self, "video_size", tuple(self.video_size))
+
+    @property
+    def options(self) -> dict[str, Any]:
+        """The task's keyword options: task_options with the axis, when given."""
+        return {**self.task_options, **({"axis": self.axis} if self.axis is not None else {})}
+
+    @property
+    def renders(self) -> bool:
+        return self.video_path is not None or self.keep_frames > 0
