@@ -262,10 +262,11 @@ def fake_run(monkeypatch):
     """run_task stand-in: orientation weight / 100 as the rolling speed, a few small frames."""
     calls = []
 
-    def run_task(task, *, duration, cost, keep_frames, video_path, **_kw):
-        calls.append(cost.weights.model_dump())
-        omega = cost.weights.orientation / 100.0
-        frames = [np.full((36, 48, 3), 10 * k, np.uint8) for k in range(min(keep_frames, 12))]
+    def run_task(spec, **_kw):
+        calls.append(spec.cost.weights.model_dump())
+        omega = spec.cost.weights.orientation / 100.0
+        frames = [np.full((36, 48, 3), 10 * k, np.uint8) for k in range(min(spec.keep_frames, 12))]
+        duration = spec.duration
         metrics = {"rotational_velocity_rad_s": omega, "drops_per_minute": 0.0, "drops": 0.0, "duration_s": duration}
         result = {"metrics": metrics, "timing": {"wall_time_s": 0.01, "render_s": 0.0}, "video": None}
         return result, SimpleNamespace(frames=frames)
