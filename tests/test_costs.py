@@ -24,7 +24,7 @@ from dexmpc.cost.weights import (
 )
 from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.tasks.base import HOLD_POSE
-from dexmpc.tasks.rolling import PAPER_WEIGHTS, RollingTask
+from dexmpc.tasks.rolling import RollingTask
 
 
 @pytest.fixture(scope="module")
@@ -226,7 +226,7 @@ def test_sensor_slices_cover_the_named_blocks(scene):
 
 def test_paper_weights_sum_of_terms(scene):
     targets = Targets(hold_pose=HOLD_POSE.copy())
-    obj = Objective(scene, CostConfig(weights=PAPER_WEIGHTS), targets)
+    obj = Objective(scene, CostConfig(weights=RollingTask.paper_weights()), targets)
     q = HOLD_POSE.copy()
     q[3] += 0.1
     data = _sensors(

@@ -388,14 +388,17 @@ def test_run_catching_defaults_to_its_max_duration(tmp_path, capsys, monkeypatch
 
 
 def test_rolling_defaults_per_axis_keep_table_one_where_not_tuned():
-    from dexmpc.tasks.rolling import AXES, AXIS_TUNING
+    from dexmpc.tasks.rolling import AXES
 
-    assert set(AXIS_TUNING) == set(AXES)
+    tuned_axes = RollingTask.defaults_data()["axis"]
+    assert set(tuned_axes) == set(AXES)
     for axis in AXES:
         cost, planner = RollingTask.defaults_for(axis=axis)
-        tuned = AXIS_TUNING[axis]
-        assert cost.weights == tuned.weights
-        assert (planner.sigma, planner.iterations) == (tuned.sigma, tuned.iterations)
+        tuned = tuned_axes[axis]
+        assert cost.weights.model_dump(include=set(tuned["weights"])) == {
+            k: tuple(v) if isinstance(v, list) else v for k, v in tuned["weights"].items()
+        }
+        assert (planner.sigma, planner.iterations) == (tuned["planner"]["sigma"], tuned["planner"]["iterations"])
         # only weights, sigma and iterations are tuned: norms and Table I's O, S, K, T stay
         assert cost.norms == RollingTask.default_cost.norms
         tuned_fields = {"sigma", "iterations"}
@@ -404,10 +407,10 @@ def test_rolling_defaults_per_axis_keep_table_one_where_not_tuned():
 
 
 def test_a_run_uses_its_axis_defaults_and_a_weights_file_merges_over_them(tmp_path):
-    from dexmpc.tasks.rolling import AXIS_TUNING
-
-    axis, tuned = next(iter(AXIS_TUNING.items()))
-    weights, sigma = tuned.weights, tuned.sigma
+    axis = "+x"
+    cost, planner = RollingTask.defaults_for(axis=axis)
+    weights, sigma = cost.weights, planner.sigma
+    assert (weights, sigma) != (RollingTask.default_cost.weights, RollingTask.planner_defaults.sigma)  # tuned
     result, _ = run_task(RunSpec("rolling", axis=axis, duration=0.1, seed=0, nthread=1))
     assert result["config"]["planner"]["sigma"] == sigma
     assert result["config"]["cost"]["weights"]["in_hand"] == list(weights.in_hand)
@@ -427,8 +430,7 @@ def test_bad_axis_fails_before_anything_is_built():
 
 
 def test_both_flipping_tasks_aim_their_flat_hand_term_at_the_tray(scene, arm_scene):
-    from dexmpc.tasks.flipping import TRAY_POSE
-
+    TRAY_POSE = np.asarray(FlippingTask.defaults_data()["targets"]["flat_pose"])
     hand, arm = FlippingTask(scene), FlippingArmTask(arm_scene)
     np.testing.assert_array_equal(hand.targets.flat_pose, TRAY_POSE)
     np.testing.assert_array_equal(arm.targets.flat_pose, TRAY_POSE)

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import functools
+import math
+import tomllib
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import ClassVar
 
 import mujoco
@@ -12,7 +16,7 @@ import numpy as np
 
 from dexmpc.cost.objective import Objective
 from dexmpc.cost.residuals import Targets
-from dexmpc.cost.weights import CostConfig
+from dexmpc.cost.weights import TERM_NAMES, ConfigError, CostConfig, Weights
 from dexmpc.models.p0_params import ACTUATOR_NAMES
 from dexmpc.models.scene import FLOOR_DEPTH, Scene
 from dexmpc.planners.predictive_sampling import PlannerConfig
@@ -20,6 +24,7 @@ from dexmpc.planners.predictive_sampling import PlannerConfig
 # A relaxed cupped hand that cradles the ball on a palm tilted fingertips-down (rad, per actuator).
 HOLD_POSE = np.array([1.2, 0.0, 0.3, 0.4, 0.6, 0.4, 0.6, 0.4, 0.6, 0.4, 0.6])
 FLAT_POSE = np.zeros(len(ACTUATOR_NAMES))
+DEFAULTS_DIR = Path(__file__).with_name("defaults")  # the shipped tasks' <name>.toml files
 
 
 class TaskError(ValueError):
@@ -40,16 +45,79 @@ class EpisodeLog:
         return np.asarray(self.sensordata)
 
 
+@dataclass(frozen=True)
+class EvalEpisode:
+    """One episode `dexmpc eval` runs for a task: its name and the task options it runs with."""
+
+    name: str
+    options: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class PaperRow:
+    """The paper's results for a task (a row of its Table III), in its words."""
+
+    label: str
+    optimal: str = "-"  # simulation, exhaustive-search weights
+    evol: str = "-"  # simulation, evolutionary (VLM) weights
+    real: str = "-"  # the real hand
+
+
+@dataclass(frozen=True)
+class AdaptGoal:
+    """What the offline (non-VLM) proposer of `dexmpc adapt` aims at for a task: `rule` names one
+    of its diagnoses (dexmpc.vlm.providers: "rotate": speed against `target` rad/s and drops;
+    "flip": flip height against `target` m, flips and drops)."""
+
+    rule: str
+    target: float
+
+
 class Task(ABC):
+    """A task: the plant's goal, its defaults (TOML data) and what the rest of dexmpc reads of it.
+
+    Declarations read by eval, search, adapt and the CLI (a new task sets those that apply):
+    `defaults_file` (weights, norms, planner, targets, the paper's weights and Table III row),
+    `tunable_terms`, `metric_names`, `score` with `score_formula` and `score_metrics`,
+    `eval_episodes`, `until_done_text`, `metrics_text`, `plot_series`, `description`,
+    `prompt_notes` and `adapt_goal`.
+    """
+
     name: str = ""
-    planner_defaults: PlannerConfig = PlannerConfig()
-    default_cost: CostConfig = CostConfig()
+    # The TOML of the task's defaults (see DEFAULTS_DIR/*.toml); a subclass's file is merged over
+    # its parent task's, so it states only what differs. None: no data of its own.
+    defaults_file: ClassVar[Path | None] = None
+    planner_defaults: PlannerConfig = PlannerConfig()  # set from defaults_file
+    default_cost: CostConfig = CostConfig()  # set from defaults_file
     scene_overrides: ClassVar[dict] = {}  # SceneOptions fields this task needs (e.g. an arm)
     handles_drops: bool = True  # the loop re-places a dropped ball; a task may manage it itself
     drop_distance: float | None = 0.12  # m; None for tasks whose ball flies (it may be far, not lost)
-    # the task's fixed targets, copied into each instance's Targets (an episode may retarget its own)
+    # the task's fixed targets, copied into each instance's Targets (an episode may retarget its own);
+    # set from the [targets] table of defaults_file
     flat_pose: ClassVar[np.ndarray] = FLAT_POSE  # Flat Hand's pose
     in_hand_point: ClassVar[np.ndarray] = np.zeros(3)  # In Hand's point, from the palm's optimal point
+
+    # the cost terms this task uses: the weights search spaces and proposers may set
+    tunable_terms: ClassVar[tuple[str, ...]] = tuple(t for t in TERM_NAMES if t != "panda_actuator")
+    metric_names: ClassVar[tuple[str, ...]] = ()  # the keys `metrics` returns
+    score_formula: ClassVar[str | None] = None  # `score` as text, for reports and prompts; None: unscored
+    score_metrics: ClassVar[tuple[str, ...]] = ()  # the metrics `score` reads
+    description: ClassVar[str | None] = None  # the task in words, for a VLM (the paper's Sec. III-C)
+    prompt_notes: ClassVar[str] = "generic.md"  # notes for the VLM, in dexmpc/vlm/prompts/tasks/
+    adapt_goal: ClassVar[AdaptGoal | None] = None  # None: the offline proposer searches at random
+
+    def __init_subclass__(cls, **kwargs: object) -> None:
+        super().__init_subclass__(**kwargs)
+        if "defaults_file" not in cls.__dict__:
+            return
+        data = cls.defaults_data()
+        cls.default_cost = _cost(data, f"{cls.name} defaults")
+        cls.planner_defaults = _planner(data.get("planner", {}), f"{cls.name} defaults")
+        targets = data.get("targets", {})
+        if "flat_pose" in targets:
+            cls.flat_pose = np.asarray(targets["flat_pose"], dtype=float)
+        if "in_hand_point" in targets:
+            cls.in_hand_point = np.asarray(targets["in_hand_point"], dtype=float)
 
     def __init__(
         self, scene: Scene, cost: CostConfig | None = None, in_hand_point: Sequence[float] | None = None
@@ -61,10 +129,73 @@ class Task(ABC):
         self.objective = Objective(scene, self.cost, self.targets)
 
     @classmethod
+    def defaults_data(cls) -> dict:
+        """The task's defaults as one table: its defaults_file merged over its parent task's."""
+        return _defaults_data(cls)
+
+    @classmethod
     def defaults_for(cls, **options: object) -> tuple[CostConfig, PlannerConfig]:
         """The default cost and planner settings for these task options (a task may tune them per
-        option, e.g. rolling per axis). A weights file is merged over this cost."""
+        option, e.g. rolling per axis, with `option_defaults`). A weights file is merged over this cost."""
         return cls.default_cost, cls.planner_defaults
+
+    @classmethod
+    def option_defaults(cls, option: str, value: str) -> tuple[CostConfig, PlannerConfig]:
+        """The defaults with the data's [<option>."<value>"] table (weights, planner) merged over them."""
+        return _option_defaults(cls, option, value)
+
+    @classmethod
+    def target_default(cls, name: str) -> object:
+        """A value of the data's [targets] table (e.g. target_height); None when it has none."""
+        return cls.defaults_data().get("targets", {}).get(name)
+
+    @classmethod
+    def paper_weights(cls) -> Weights | None:
+        """The paper's weights for this task (the data's [paper.weights]); None when it gave none."""
+        table = cls.defaults_data().get("paper", {}).get("weights")
+        return None if table is None else Weights.model_validate(table)
+
+    @classmethod
+    def paper_row(cls) -> PaperRow | None:
+        """The paper's Table III row for this task (the data's [paper.table]); None when it has none."""
+        table = cls.defaults_data().get("paper", {}).get("table")
+        return None if table is None else PaperRow(**table)
+
+    @classmethod
+    def paper_episode_row(cls, episode: str) -> PaperRow | None:
+        """The paper's result for one of the task's eval episodes (e.g. one rolling axis), if it gives one."""
+        table = cls.defaults_data().get("paper", {}).get("episodes", {}).get(episode)
+        return None if table is None else PaperRow(label=episode, **table)
+
+    @classmethod
+    def eval_episodes(cls, eval_options: Mapping[str, object]) -> list[EvalEpisode]:
+        """The episodes `dexmpc eval` runs for this task (eval_options: the eval's settings, such as
+        {"throws": 100}). Default: one episode named after the task, with its default options."""
+        return [EvalEpisode(cls.name)]
+
+    @classmethod
+    def until_done_text(cls, eval_options: Mapping[str, object]) -> str | None:
+        """None: an eval without --duration runs this task for the eval's default duration.
+        Otherwise it runs until the task stops itself, and this says when, in words."""
+        return None
+
+    @classmethod
+    def score(cls, metrics: Mapping[str, object]) -> float:
+        """The task score of an episode's metrics (higher is better), as `score_formula` says;
+        ConfigError when a metric it needs is missing."""
+        raise ConfigError(f"task {cls.name!r} has no score")
+
+    @classmethod
+    def metrics_text(cls, metrics: Mapping[str, float]) -> str:
+        """The metrics in the paper's wording (for the eval table)."""
+        return ", ".join(f"{k}={v:.4g}" for k, v in metrics.items() if isinstance(v, int | float))
+
+    @classmethod
+    def plot_series(cls, sensor: object, data: np.ndarray, task_options: Mapping[str, object]) -> dict:
+        """What this task adds to an episode's plots, from its sensor log `data` (``sensor(data, name)``
+        reads one sensor, as Scene.sensor does): "ball_height" with "target_height" (a height plot),
+        or "angular_velocity" about "axis" with "desired_speed" (a rotation plot). Default: nothing."""
+        return {}
 
     def initial_ctrl(self) -> np.ndarray:
         """Hand in the hold pose; an arm (if any) at its home pose."""
@@ -103,6 +234,85 @@ class Task(ABC):
     def describe(self) -> dict:
         """Task options for the JSON config block (a task adds its own to these)."""
         return {"in_hand_point_m": self.targets.in_hand_point.tolist()}
+
+
+def metric_value(metrics: Mapping[str, object], key: str, *, missing_zero: bool = False) -> float:
+    """A finite metric as a float; ConfigError (one line) when missing or not a number, unless
+    `missing_zero` (then 0.0)."""
+    value = metrics.get(key)
+    if value is None and missing_zero:
+        return 0.0
+    if value is None:
+        raise ConfigError(f"metric {key!r} missing (have: {', '.join(sorted(metrics)) or 'none'})")
+    try:
+        value = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise ConfigError(f"metric {key!r} is not a number: {value!r}") from None
+    if not math.isfinite(value):
+        if missing_zero:
+            return 0.0
+        raise ConfigError(f"metric {key!r} is not finite: {value}")
+    return value
+
+
+def format_number(value: object, digits: int) -> str:
+    """`value` with `digits` decimals; "-" when it is not a finite number."""
+    if not isinstance(value, int | float) or not math.isfinite(value):
+        return "-"
+    return f"{value:.{digits}f}"
+
+
+@functools.cache
+def read_defaults(path: Path) -> dict:
+    """A task defaults TOML file (read once)."""
+    with open(path, "rb") as f:
+        return tomllib.load(f)
+
+
+def _merged(base: dict, over: Mapping) -> dict:
+    """`over` merged into a copy of `base`, table by table."""
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = _merged(out[key], value) if isinstance(value, Mapping) and isinstance(out.get(key), dict) else value
+    return out
+
+
+@functools.cache
+def _defaults_data(cls: type[Task]) -> dict:
+    data: dict = {}
+    for klass in reversed(cls.__mro__):
+        path = klass.__dict__.get("defaults_file")
+        if path is not None:
+            data = _merged(data, read_defaults(Path(path)))
+    return data
+
+
+def _cost(table: Mapping, what: str) -> CostConfig:
+    try:
+        return CostConfig.model_validate({"weights": table.get("weights", {}), "norms": table.get("norms", {})})
+    except ValueError as exc:
+        raise ConfigError(f"{what}: {exc}") from None
+
+
+def _planner(table: Mapping, what: str) -> PlannerConfig:
+    table = dict(table)
+    shared = table.get("shared_noise_actuators")
+    if shared is not None:  # actuator names in the data
+        table["shared_noise_actuators"] = tuple(ACTUATOR_NAMES.index(n) for n in shared)
+    try:
+        return PlannerConfig.model_validate(table)
+    except ValueError as exc:
+        raise ConfigError(f"{what}: {exc}") from None
+
+
+@functools.cache
+def _option_defaults(cls: type[Task], option: str, value: str) -> tuple[CostConfig, PlannerConfig]:
+    data = cls.defaults_data()
+    table = data.get(option, {}).get(value, {})
+    what = f"{cls.name} defaults [{option}.{value!r}]"
+    cost = _cost(_merged(data, {"weights": table.get("weights", {})}), what)
+    planner = _planner(_merged(data.get("planner", {}), table.get("planner", {})), what)
+    return cost, planner
 
 
 def _point(value: Sequence[float], what: str) -> np.ndarray:

@@ -10,30 +10,30 @@ hardware (24 of 36 throws, 67 %).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 
 import mujoco
 import numpy as np
 
-from dexmpc.cost.weights import CostConfig, Weights
+from dexmpc.cost.weights import CostConfig
 from dexmpc.models.scene import Scene
-from dexmpc.tasks.base import HOLD_POSE, EpisodeLog, Task, TaskError
+from dexmpc.tasks.base import (
+    DEFAULTS_DIR,
+    HOLD_POSE,
+    EpisodeLog,
+    EvalEpisode,
+    Task,
+    TaskError,
+    format_number,
+    metric_value,
+)
 
 GRAVITY = 9.81
 HOLD_TIME = 2.0  # s after first contact
 MAX_FLIGHT = 1.5  # s without touching the hand: a miss
 IN_HAND_RADIUS = 0.06  # m from the palm's optimal point
 AT_REST_SPEED = 0.1  # m/s relative to the palm
-
-# The paper's hardware catching weights (non-zero ones only).
-PAPER_CATCH_WEIGHTS = Weights(in_hand=(1000, 1000, 1000), faive_actuator=0.1, hold_ball=100)
-# Our defaults: a stronger pull to the palm centre and damping of the ball's velocity hold balls
-# that the paper's weights let roll off the pinky edge (20 seeded throws: 90 % vs 50 %).
-TUNED_CATCH_WEIGHTS = Weights(
-    in_hand=(10000, 10000, 5000), linear_velocity=(40, 40, 20), faive_actuator=0.1, hold_ball=30
-)
-
 
 @dataclass(frozen=True)
 class ThrowDistribution:
@@ -79,9 +79,13 @@ def sample_throw(scene: Scene, rng: np.random.Generator, dist: ThrowDistribution
 
 class CatchingTask(Task):
     name = "catching"
-    default_cost = CostConfig(weights=TUNED_CATCH_WEIGHTS)
+    defaults_file = DEFAULTS_DIR / "catching.toml"
     handles_drops = False  # a missed throw ends that throw; the task launches the next
     drop_distance = None
+    metric_names = ("catch_success_rate", "throws", "catches", "duration_s")
+    score_formula = "catch_success_rate"  # caught / throws, in [0, 1]
+    score_metrics = ("catch_success_rate",)
+    prompt_notes = "catching.md"
 
     def __init__(
         self,
@@ -102,6 +106,25 @@ class CatchingTask(Task):
         self._launched_at = 0.0
         self._contact_at: float | None = None
         self._current: Throw | None = None
+
+    @classmethod
+    def eval_episodes(cls, eval_options: Mapping[str, object]) -> list[EvalEpisode]:
+        return [EvalEpisode(cls.name, {"throws": int(eval_options.get("throws", 100))})]  # type: ignore[call-overload]
+
+    @classmethod
+    def until_done_text(cls, eval_options: Mapping[str, object]) -> str | None:
+        return f"until all {eval_options.get('throws', 100)} throws are done"
+
+    @classmethod
+    def score(cls, metrics: Mapping[str, object]) -> float:
+        return metric_value(metrics, "catch_success_rate")
+
+    @classmethod
+    def metrics_text(cls, metrics: Mapping[str, float]) -> str:
+        n, k = int(metrics.get("throws", 0)), int(metrics.get("catches", 0))
+        rate, low, high = (100 * metrics.get(key, d) for key, d in (("catch_success_rate", math.nan),
+                                                                   ("ci95_low", 0.0), ("ci95_high", 1.0)))
+        return f"{format_number(rate, 0)} % ({k}/{n}), 95 % CI {format_number(low, 0)}-{format_number(high, 0)} %"
 
     @property
     def max_duration(self) -> float:

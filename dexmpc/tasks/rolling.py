@@ -6,16 +6,24 @@ about the axis (as the paper does on hardware), so the planner always chases a r
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
 from dexmpc.cost.residuals import axis_angle_quat, quat_multiply
-from dexmpc.cost.weights import CostConfig, NormChoice, Weights
+from dexmpc.cost.weights import CostConfig
 from dexmpc.models.scene import Scene
 from dexmpc.planners.predictive_sampling import PlannerConfig
-from dexmpc.tasks.base import EpisodeLog, Task, TaskError
+from dexmpc.tasks.base import (
+    DEFAULTS_DIR,
+    AdaptGoal,
+    EpisodeLog,
+    EvalEpisode,
+    Task,
+    TaskError,
+    format_number,
+    metric_value,
+)
 
 AXES: dict[str, np.ndarray] = {
     f"{sign}{name}": s * np.eye(3)[i] for i, name in enumerate("xyz") for sign, s in (("+", 1.0), ("-", -1.0))
@@ -23,63 +31,7 @@ AXES: dict[str, np.ndarray] = {
 
 LEAD_ANGLE = np.deg2rad(60.0)
 DESIRED_SPEED = 1.0  # rad/s
-
-# The paper's exhaustive-search rolling weights (Section IV-A).
-PAPER_WEIGHTS = Weights(
-    in_hand=(1000, 1000, 1000),
-    orientation=20,
-    linear_velocity=(10, 10, 10),
-    height=0,
-    flat_hand=0,
-    hold_ball=10,
-    faive_actuator=0.1,
-)
-
-
-# Our defaults: the paper's weights with In Hand raised to (2e4, 2e4, 1e3). With the paper's
-# In Hand 1000 the 60-degree orientation target outweighs a 3 cm offset and the ball is rolled off
-# the palm (60 s, seed 0: 13-52 drops/min on five of six axes); the stronger pull keeps it in
-# (30 s, seed 0: 0-2 drops/min on +x, +y, -y, +z) at the price of speed.
-TUNED_WEIGHTS = PAPER_WEIGHTS.model_copy(update={"in_hand": (20000.0, 20000.0, 1000.0)})
-
-
-def _tuned(in_hand: tuple[float, float, float], orientation: float, lin_vel: float, hold: float) -> Weights:
-    """TUNED_WEIGHTS with the four terms the per-axis searches varied."""
-    return TUNED_WEIGHTS.model_copy(
-        update={"in_hand": in_hand, "orientation": orientation, "linear_velocity": (lin_vel,) * 3, "hold_ball": hold}
-    )
-
-
-@dataclass(frozen=True)
-class AxisTuning:
-    """An axis's default weights and the planner settings that differ from Table I."""
-
-    weights: Weights
-    sigma: float
-    iterations: int  # lock-step planner iterations per control step (PlannerConfig.iterations)
-
-
-# Per-axis defaults. Weights and sigma: log-uniform random search (40-60 s episodes, seeds
-# 100-411, score = min(omega, 1) - 0.5 drops/min, one planner iteration per control step), then
-# checked at 60 s on seeds 0 and 1. What made the difference is a far stronger In Hand pull across
-# the palm (y): balls are lost over the pinky edge, which nothing blocks. Then, on seed 1 only
-# (60, 200 and 300 s): 2 planner iterations per control step instead of 1 (the real-time planner
-# on 2 cores runs ~5 anyway), which sped every axis up (300 s: +x 1.26, -y 1.74, -z 1.18 rad/s,
-# no drops), and with it In Hand y raised to 1e6 about +y (TUNED_WEIGHTS otherwise; 2e4: 2.0
-# drops/min) and to 1e5 about +z (2.6e4: 0.6 drops/min). About -x: 4 iterations and Orientation
-# 120 instead of 241 (240 s, seeds 1 and 2: 1.86 and 1.69 rad/s, no drops; 3 iterations, 241:
-# 0.68 at 300 s on seed 1, stalling after 200 s; 3 iterations, 120: 0.33 at 600 s on seed 0).
-# About +y: sigma 0.2 and 4 iterations instead of 0.1 and 2 (300 s, seeds 1 and 2: 1.15 and 1.18
-# rad/s, 0 and 0.2 drops/min; 3 iterations: 0.97 and 1.01; sigma 0.1, 2 iterations at 60 s: 0.58
-# and 0.63, and 0.50 at 600 s on seed 0).
-AXIS_TUNING: dict[str, AxisTuning] = {
-    "+x": AxisTuning(_tuned((30175.3, 319824.5, 2897.2), 93.0, 16.1, 14.9), 0.2, 2),
-    "-x": AxisTuning(_tuned((26456.7, 672199.8, 1728.9), 120.0, 14.8, 11.4), 0.185, 4),
-    "+y": AxisTuning(_tuned((20000.0, 1000000.0, 1000.0), 20.0, 10.0, 10.0), 0.2, 4),
-    "-y": AxisTuning(_tuned((6215.2, 1079889.5, 12366.4), 201.8, 10.7, 20.7), 0.331, 2),
-    "+z": AxisTuning(_tuned((42084.0, 100000.0, 1967.0), 18.9, 7.3, 11.5), 0.182, 2),
-    "-z": AxisTuning(_tuned((11085.0, 169457.0, 4375.0), 21.1, 30.6, 10.7), 0.127, 2),
-}
+DROP_PENALTY = 0.1  # score per drop per minute
 
 
 def parse_axis(text: str) -> str:
@@ -93,8 +45,14 @@ def parse_axis(text: str) -> str:
 
 class RollingTask(Task):
     name = "rolling"
-    planner_defaults = PlannerConfig(order=0, num_knots=5, num_samples=10, horizon=25, sigma=0.1)
-    default_cost = CostConfig(weights=TUNED_WEIGHTS, norms={"in_hand": NormChoice(name="quadratic")})
+    defaults_file = DEFAULTS_DIR / "rolling.toml"  # per-axis weights and planner in its [axis."..."] tables
+    metric_names = ("rotational_velocity_rad_s", "drops_per_minute", "drops", "duration_s")
+    # 1.0 = the target speed and no drops; one drop per minute costs as much as 0.1 rad/s of speed error
+    score_formula = f"1 - |rotational_velocity_rad_s - {DESIRED_SPEED:g}| - {DROP_PENALTY:g} * drops_per_minute"
+    score_metrics = ("rotational_velocity_rad_s", "drops_per_minute")
+    description = "Rotate the ball while ensuring it does not fall down"
+    prompt_notes = "rolling.md"
+    adapt_goal = AdaptGoal(rule="rotate", target=DESIRED_SPEED)
 
     def __init__(
         self,
@@ -111,10 +69,29 @@ class RollingTask(Task):
 
     @classmethod
     def defaults_for(cls, axis: str = "-y", **options: object) -> tuple[CostConfig, PlannerConfig]:
-        tuned = AXIS_TUNING[parse_axis(axis)]
-        cost = cls.default_cost.model_copy(update={"weights": tuned.weights})
-        planner = cls.planner_defaults.model_copy(update={"sigma": tuned.sigma, "iterations": tuned.iterations})
-        return cost, planner
+        return cls.option_defaults("axis", parse_axis(axis))
+
+    @classmethod
+    def eval_episodes(cls, eval_options: Mapping[str, object]) -> list[EvalEpisode]:
+        """One episode per axis: rolling_+x ... rolling_-z."""
+        return [EvalEpisode(f"{cls.name}_{axis}", {"axis": axis}) for axis in AXES]
+
+    @classmethod
+    def score(cls, metrics: Mapping[str, object]) -> float:
+        omega = metric_value(metrics, "rotational_velocity_rad_s")  # negative when it rolls the wrong way
+        drops = metric_value(metrics, "drops_per_minute")
+        return 1.0 - abs(omega - DESIRED_SPEED) / DESIRED_SPEED - DROP_PENALTY * drops
+
+    @classmethod
+    def metrics_text(cls, metrics: Mapping[str, float]) -> str:
+        speed, drops = metrics.get("rotational_velocity_rad_s"), metrics.get("drops_per_minute")
+        return f"{format_number(speed, 2)} rad/s, {format_number(drops, 1)} drops/min"
+
+    @classmethod
+    def plot_series(cls, sensor: object, data: np.ndarray, task_options: Mapping[str, object]) -> dict:
+        axis = str(task_options.get("axis", "-y"))
+        omega = sensor(data, "ball_angvel") @ AXES[axis]  # type: ignore[operator]
+        return {"axis": axis, "angular_velocity": omega, "desired_speed": DESIRED_SPEED}
 
     def update_targets(self, sensordata: np.ndarray, time: float) -> None:
         quat = self.scene.sensor(sensordata, "ball_quat")
