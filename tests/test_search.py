@@ -20,7 +20,7 @@ from dexmpc.cli.main import main
 from dexmpc.cost.weights import ConfigError, load_cost_config
 from dexmpc.tasks.rolling import RollingTask
 from dexmpc.tuning.executors import LocalExecutor
-from dexmpc.tuning.score import SCORES, average_metrics, task_score
+from dexmpc.tuning.score import average_metrics, scored_tasks, task_score
 from dexmpc.tuning.search import SearchSettings, finished_trials, run_search
 from dexmpc.tuning.space import default_space_path, load_space, parse_space
 
@@ -69,7 +69,7 @@ def test_score_formulas_against_hand_values():
     assert task_score("flipping_arm", {**arm, "flip_height_m": 0.15}) == pytest.approx(1 - 0.3 + 1.0)
     # catching: the success rate
     assert task_score("catching", {"catch_success_rate": 24 / 36, "throws": 36}) == pytest.approx(2 / 3)
-    assert set(SCORES) == set(TASKS)
+    assert scored_tasks() == sorted(TASKS)
 
 
 def test_score_errors_and_seed_average():

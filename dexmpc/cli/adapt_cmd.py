@@ -25,7 +25,7 @@ from dexmpc.cli import PROG
 from dexmpc.cli.argtypes import SEED_LIMIT, integer, number, seed
 from dexmpc.cost.weights import ConfigError
 from dexmpc.runtime.episode import EpisodeInterrupted
-from dexmpc.tasks.registry import task_names
+from dexmpc.tasks.registry import get_task_class, task_names
 
 EXIT_PROVIDER = 1
 EXIT_USAGE = 2
@@ -36,13 +36,6 @@ EXIT_CODES_HELP = (
     "(finished iterations are kept: continue with --resume); 2 bad input or a fatal provider error "
     "(bad key, 4xx); 130 interrupted"
 )
-
-# The paper's task descriptions (Sec. III-C), used when --describe is not given.
-DEFAULT_DESCRIPTIONS = {
-    "rolling": "Rotate the ball while ensuring it does not fall down",
-    "flipping": "Flip the ball while ensuring it does not fall down",
-    "flipping_arm": "Flip the ball while ensuring it does not fall down",
-}
 
 # (dest, AdaptSettings field) of options that default from the session on --resume
 _SESSION_OPTIONS = {
@@ -148,7 +141,7 @@ def _settings(args: argparse.Namespace, out_dir: Path):
             raise ConfigError(f"cannot resume: {out_dir} holds a {settings.task!r} session, not {args.task!r}")
         return settings
     if given["description"] is None:
-        given["description"] = DEFAULT_DESCRIPTIONS.get(args.task)
+        given["description"] = get_task_class(args.task).description  # the paper's words (Sec. III-C)
         if given["description"] is None:
             raise ConfigError(f"--describe is required for task {args.task!r} (say what the task is)")
     return AdaptSettings(task=args.task, **{k: v for k, v in given.items() if v is not None})

@@ -26,7 +26,7 @@ from dexmpc.planners.rollout_backend import RolloutBackend, get_state
 from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop
 from dexmpc.runtime.episode import run_task
 from dexmpc.runtime.spec import RunSpec
-from dexmpc.tasks.registry import make_task
+from dexmpc.tasks.registry import REFERENCE_TASK, make_task
 
 K_MAX = 4096  # PlannerConfig's upper bound on num_samples
 BUDGET_S = 1.0 / CONTROL_HZ
@@ -79,7 +79,8 @@ class PlannerBench:
 
     def __init__(self, horizon: int = 25, nthread: int | None = None, warmup_s: float = 2.0, seed: int = 0) -> None:
         self.scene = build_scene(SceneOptions(hand="ours"))
-        self.task = make_task("rolling", self.scene, None, axis="-y")
+        name, options = REFERENCE_TASK
+        self.task = make_task(name, self.scene, None, **options)
         self.base_config = self.task.planner_defaults.model_copy(update={"horizon": horizon})
         warm = ClosedLoop(self.task, self.task.planner_defaults, seed=seed, nthread=nthread)
         try:
@@ -208,16 +209,18 @@ def bench_planner(
 
     lockstep = None
     if rtf_duration > 0:
-        say(f"lock-step rolling task for {rtf_duration:g} s")
-        result, _ = run_task(RunSpec("rolling", axis="-y", duration=rtf_duration, seed=0, nthread=nthread))
+        say(f"lock-step {REFERENCE_TASK[0]} task for {rtf_duration:g} s")
+        result, _ = run_task(
+            RunSpec(REFERENCE_TASK[0], task_options=REFERENCE_TASK[1], duration=rtf_duration, seed=0, nthread=nthread)
+        )
         lockstep = {"duration_s": rtf_duration, **result["timing"], "metrics": result["metrics"]}
     info["load_average_end"] = machine_info(bench.nthread)["load_average"]
     return {
         "machine": info,
         "settings": {
-            "task": "rolling",
+            "task": REFERENCE_TASK[0],
             "model": "ours",
-            "axis": "-y",
+            **REFERENCE_TASK[1],
             "ks": list(ks),
             "horizon": horizon,
             "iterations": iterations,

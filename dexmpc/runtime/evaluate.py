@@ -1,9 +1,10 @@
 """`dexmpc eval`: every task with its default (or given) weights, side by side with the paper.
 
-`plan_episodes` turns the task list into episodes (rolling: one per axis, named ``rolling_+x`` ...
-``rolling_-z``; every other task: one episode named after it). `run_episodes` runs them in worker
-processes (a `dexmpc.runtime.pool.WorkerPool`; each episode single-threaded, nthread=1) and keeps
-going when one fails. `write_outputs` writes, into the output folder:
+`plan_episodes` turns the task list into episodes, as each task declares (`Task.eval_episodes`:
+rolling one per axis, named ``rolling_+x`` ... ``rolling_-z``; by default one named after the
+task). `run_episodes` runs them in worker processes (a `dexmpc.runtime.pool.WorkerPool`; each
+episode single-threaded, nthread=1) and keeps going when one fails. `write_outputs` writes, into
+the output folder:
 
 * ``results.json``: {episode name: the object ``dexmpc run --json`` writes}; a failed episode maps
   to {"task", "episode", "error"}; an unfinished one (Ctrl-C) is left out;
@@ -20,7 +21,6 @@ going when one fails. `write_outputs` writes, into the output folder:
 
 from __future__ import annotations
 
-import math
 import os
 import time as wallclock
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -38,40 +38,14 @@ from dexmpc.runtime.outputs import check_output_path, write_json, write_text_ato
 from dexmpc.runtime.over_seeds import SEED_SEPARATOR, seeded_name, summarize, summary_markdown
 from dexmpc.runtime.pool import WorkerPool
 from dexmpc.runtime.spec import RunSpec
-from dexmpc.tasks.base import TaskError
+from dexmpc.tasks.base import PaperRow, Task, TaskError
+from dexmpc.tasks.base import format_number as _num
 from dexmpc.tasks.flip_metrics import LEAVE_HEIGHT
-from dexmpc.tasks.flipping import FlippingTask
-from dexmpc.tasks.registry import get_task_class
-from dexmpc.tasks.rolling import AXES, DESIRED_SPEED, RollingTask
+from dexmpc.tasks.registry import get_task_class, registered_tasks
 from dexmpc.text import one_line
 
-EVAL_TASKS: tuple[str, ...] = ("rolling", "flipping", "flipping_arm", "catching")
+EVAL_TASKS: tuple[str, ...] = tuple(registered_tasks())
 DEFAULT_EVAL_DURATION_S = 600.0
-ROLLING_AXES: tuple[str, ...] = ("+x", "-x", "+y", "-y", "+z", "-z")
-
-# The paper's Table III (simulation with the exhaustive-search weights, simulation with the
-# evolutionary (VLM) weights, the real hand) and, for rolling, the per-axis simulation results of
-# Section IV-B-1 ("omega_x = 0.96 rad/s ..., without the ball falling off"). The text gives the
-# evolutionary rolling result as -omega_x = 0.97 rad/s with 0.6 drops/min; Table III says 0.99 rad/s.
-PAPER_TABLE: dict[str, tuple[str, str, str, str]] = {
-    # task: (row label, sim optimal weights, sim evol. weights, real)
-    "rolling": ("Ball rolling", "1 rad/s, no drops", "0.99 rad/s, 0.6 drops/min", "0.35 rad/s, occasional drops"),
-    "flipping": (
-        "Ball flipping",
-        "9.6 cm, 48 flips/min, 1 drop/min",
-        "14 cm, 91 flips/min, 33 drops/min",
-        "frequent drops",
-    ),
-    "flipping_arm": (
-        "Ball flipping (robot arm)",
-        "11.4 cm, 100 flips/min, no drops",
-        "not investigated",
-        "not feasible",
-    ),
-    "catching": ("Ball catching", "not investigated", "not investigated", "67 % (24/36)"),
-}
-PAPER_ROLLING_AXES: dict[str, float] = {"+x": 0.96, "-x": 0.97, "+y": 0.96, "-y": 0.96, "+z": 1.01, "-z": 0.99}
-PAPER_ROLLING_EVOL_AXIS = ("-x", "0.97 rad/s, 0.6 drops/min")
 
 DoneCallback = Callable[[str, dict, int, int], None]  # (episode name, its entry, finished, total)
 EpisodeFn = Callable[["EpisodeSpec"], dict]  # runs in a worker: {"result": ..., "series": ...}
@@ -101,7 +75,7 @@ def parse_tasks(text: str) -> list[str]:
             get_task_class(name)
             names.append(name)
     if not names:
-        raise TaskError(f"no task given; choose from {', '.join(EVAL_TASKS)}")
+        raise TaskError(f"no task given; choose from {', '.join(registered_tasks())}")
     return names
 
 
@@ -127,8 +101,10 @@ def plan_episodes(
     weights: Mapping[str, str] | None = None,
     throws: int = 100,
 ) -> list[EpisodeSpec]:
-    """The episodes for `tasks`. duration None: DEFAULT_EVAL_DURATION_S, and catching runs until
-    its `throws` throws are done. Weights files are read here, so a bad one fails before any run."""
+    """The episodes for `tasks`, as each task's `eval_episodes` declares. duration None:
+    DEFAULT_EVAL_DURATION_S, or, for a task with an `until_done_text` (catching), until it stops
+    itself (catching: after its `throws` throws). Weights files are read here, so a bad one fails
+    before any run."""
     weights = dict(weights or {})
     for task in tasks:
         get_task_class(task)
@@ -141,18 +117,25 @@ def plan_episodes(
     for task, path in weights.items():
         load_cost_config(path, get_task_class(task).default_cost)  # ConfigError with the reason
         resolved[task] = str(Path(path).expanduser().resolve())
+    eval_options = {"throws": int(throws)}
     specs: list[EpisodeSpec] = []
     for task in tasks:
-        common = {"seed": int(seed), "weights_path": resolved.get(task)}
-        if task == "rolling":
-            for axis in ROLLING_AXES:
-                specs.append(
-                    EpisodeSpec(f"rolling_{axis}", task, duration or DEFAULT_EVAL_DURATION_S, axis=axis, **common)
+        cls = get_task_class(task)
+        default = None if cls.until_done_text(eval_options) else DEFAULT_EVAL_DURATION_S
+        for episode in cls.eval_episodes(eval_options):
+            options = dict(episode.options)
+            axis = options.pop("axis", None)  # run_task's own parameter
+            specs.append(
+                EpisodeSpec(
+                    episode.name,
+                    task,
+                    duration or default,
+                    seed=int(seed),
+                    axis=axis,
+                    weights_path=resolved.get(task),
+                    task_options=options,
                 )
-        elif task == "catching":
-            specs.append(EpisodeSpec(task, task, duration, task_options={"throws": int(throws)}, **common))
-        else:
-            specs.append(EpisodeSpec(task, task, duration or DEFAULT_EVAL_DURATION_S, **common))
+            )
     return specs
 
 
@@ -179,18 +162,12 @@ def episode_series(task: str, result: dict, log) -> dict:
         "drop_times": [float(t) for t in log.drop_times],
         "terms": term_cost_series(log.term_costs),
     }
-    if not (issubclass(cls, FlippingTask | RollingTask) and len(times)):
+    if not len(times) or cls.plot_series.__func__ is Task.plot_series.__func__:  # nothing task-specific
         return series
     scene = build_scene(SceneOptions(**cls.scene_overrides))  # the same sensor layout as the run's
-    data = log.array()
-    options = result["config"]["task_options"]
-    if issubclass(cls, FlippingTask):
-        series["ball_height"] = scene.sensor(data, "ball_pos")[:, 2].copy()
-        series["target_height"] = options.get("target_height_m")
-    else:
-        axis = options.get("axis", "-y")
-        series["axis"] = axis
-        series["rotation_angle"] = rotation_angle(times, scene.sensor(data, "ball_angvel") @ AXES[axis])
+    series.update(cls.plot_series(scene.sensor, log.array(), result["config"]["task_options"]))
+    if "angular_velocity" in series:
+        series["rotation_angle"] = rotation_angle(times, series.pop("angular_velocity"))
     return series
 
 
@@ -295,50 +272,41 @@ def _load_average() -> list[float] | None:
         return None
 
 
-def _num(value: object, digits: int) -> str:
-    if not isinstance(value, int | float) or not math.isfinite(value):
-        return "-"
-    return f"{value:.{digits}f}"
-
-
-def _ours(task: str, metrics: Mapping[str, float]) -> str:
-    """Our metrics in the paper's wording."""
-    if "rotational_velocity_rad_s" in metrics:
-        return (
-            f"{_num(metrics['rotational_velocity_rad_s'], 2)} rad/s, "
-            f"{_num(metrics.get('drops_per_minute'), 1)} drops/min"
-        )
-    if "flips_per_minute" in metrics:
-        return (
-            f"{_num(100 * metrics.get('flip_height_m', 0.0), 1)} cm, {_num(metrics['flips_per_minute'], 1)} flips/min, "
-            f"{_num(metrics.get('drops_per_minute'), 1)} drops/min"
-        )
-    if "catch_success_rate" in metrics:
-        n, k = int(metrics.get("throws", 0)), int(metrics.get("catches", 0))
-        return (
-            f"{_num(100 * metrics['catch_success_rate'], 0)} % ({k}/{n}), 95 % CI "
-            f"{_num(100 * metrics.get('ci95_low', 0.0), 0)}-{_num(100 * metrics.get('ci95_high', 1.0), 0)} %"
-        )
-    return ", ".join(f"{k}={v:.4g}" for k, v in metrics.items() if isinstance(v, int | float))
-
-
 def summary_cell(entry: Mapping | None) -> str:
     if entry is None:
         return "not finished"
     if "error" in entry:
         return "failed: " + one_line(entry["error"])[:120].replace("|", "/")
-    return _ours(entry.get("task", ""), entry.get("metrics") or {}) + (
+    return _metrics_text(entry.get("task", ""), entry.get("metrics") or {}) + (
         " (interrupted)" if entry.get("interrupted") else ""
     )
 
 
-def _rolling_summary(entries: list[dict], total: int) -> str:
+def _metrics_text(task: str, metrics: Mapping[str, float]) -> str:
+    """Our metrics in the paper's wording, as the task words them."""
+    try:
+        return get_task_class(task).metrics_text(metrics)
+    except TaskError:  # not a registered task: the generic wording
+        return ", ".join(f"{k}={v:.4g}" for k, v in metrics.items() if isinstance(v, int | float))
+
+
+def _mean_summary(task: str, entries: list[dict], total: int) -> str:
+    """The mean of a task's episodes' metrics (e.g. over rolling's axes), in the task's wording."""
+    from dexmpc.tuning.score import average_metrics
+
     ok = [e for e in entries if "error" not in e and e.get("metrics")]
     if not ok:
         return "failed" if entries else "not finished"
-    speed = float(np.mean([e["metrics"]["rotational_velocity_rad_s"] for e in ok]))
-    drops = float(np.mean([e["metrics"]["drops_per_minute"] for e in ok]))
-    return f"{speed:.2f} rad/s, {drops:.1f} drops/min (mean of {len(ok)}/{total} axes)"
+    mean = {k: v for k, v in average_metrics([e["metrics"] for e in ok]).items() if v is not None}
+    return f"{_metrics_text(task, mean)} (mean of {len(ok)}/{total} episodes)"
+
+
+def _paper_row(task: str) -> PaperRow:
+    try:
+        row = get_task_class(task).paper_row()
+    except TaskError:
+        row = None
+    return row or PaperRow(label=task)
 
 
 def _seeds_text(settings: Mapping) -> str:
@@ -365,28 +333,25 @@ def results_markdown(outcome: EvalOutcome, settings: Mapping, machine: Mapping, 
         header,
         "|---|---|---|---|---|",
     ]
-    for task in [*PAPER_TABLE, *[t for t in tasks if t not in PAPER_TABLE]]:
-        label, optimal, evol, real = PAPER_TABLE.get(task, (task, "-", "-", "-"))
+    with_paper = [t for t in registered_tasks() if get_task_class(t).paper_row() is not None]
+    for task in [*with_paper, *[t for t in tasks if t not in with_paper]]:
+        row = _paper_row(task)
+        label, optimal, evol, real = row.label, row.optimal, row.evol, row.real
         if task not in tasks:
             lines.append(f"| {label} | not run | {optimal} | {evol} | {real} |")
             continue
         specs = [spec for spec in outcome.specs if spec.task == task]
-        if task != "rolling":
-            for spec in specs:
-                name = label if len(specs) == 1 else f"{label}: {spec.name}"
-                lines.append(
-                    f"| {name} | {summary_cell(outcome.results.get(spec.name))} | {optimal} | {evol} | {real} |"
-                )
+        if len(specs) == 1:
+            cell = summary_cell(outcome.results.get(specs[0].name))
+            lines.append(f"| {label} | {cell} | {optimal} | {evol} | {real} |")
             continue
         entries = [outcome.results[spec.name] for spec in specs if spec.name in outcome.results]
-        lines.append(f"| {label} | {_rolling_summary(entries, len(specs))} | {optimal} | {evol} | {real} |")
+        lines.append(f"| {label} | {_mean_summary(task, entries, len(specs))} | {optimal} | {evol} | {real} |")
         for spec in specs:
-            paper_axis = PAPER_ROLLING_AXES.get(spec.axis or "")
-            paper_axis_text = f"{paper_axis:.2f} rad/s, no drops" if paper_axis is not None else "-"
-            evol_axis = PAPER_ROLLING_EVOL_AXIS[1] if spec.axis == PAPER_ROLLING_EVOL_AXIS[0] else "-"
+            episode_row = _episode_paper_row(spec) or PaperRow(label=spec.name)
             lines.append(
                 f"| &nbsp;&nbsp;{spec.name} | {summary_cell(outcome.results.get(spec.name))} | "
-                f"{paper_axis_text} | {evol_axis} | - |"
+                f"{episode_row.optimal} | {episode_row.evol} | - |"
             )
     lines += [
         "",
@@ -443,11 +408,19 @@ def seeds_summary(outcome: EvalOutcome) -> dict[str, dict]:
     return summarize(episodes)
 
 
+def _episode_paper_row(spec: EpisodeSpec) -> PaperRow | None:
+    """The paper's result for this episode (rolling: its axis), whatever its seed; None if none."""
+    name = spec.name.rpartition(SEED_SEPARATOR)[0] or spec.name
+    try:
+        return get_task_class(spec.task).paper_episode_row(name)
+    except TaskError:
+        return None
+
+
 def _paper_sim(spec: EpisodeSpec) -> str:
-    """The paper's simulation figure for an episode (rolling: its axis)."""
-    if spec.task == "rolling" and spec.axis in PAPER_ROLLING_AXES:
-        return f"{PAPER_ROLLING_AXES[spec.axis]:.2f} rad/s, no drops"
-    return PAPER_TABLE.get(spec.task, ("", "-"))[1]
+    """The paper's simulation figure for an episode (rolling: its axis), else its task's."""
+    row = _episode_paper_row(spec) or _paper_row(spec.task)
+    return row.optimal
 
 
 def _with_seeds_section(markdown: str, outcome: EvalOutcome, summary: Mapping[str, dict], seeds: Sequence[int]) -> str:
@@ -460,6 +433,7 @@ def write_plots(out: Path, outcome: EvalOutcome) -> list[str]:
     """The PNGs for the finished episodes; returns their file names."""
     written: list[str] = []
     rotation: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    desired_speed = None
     for spec in outcome.specs:
         series = outcome.series.get(spec.name)
         if series is None:
@@ -478,6 +452,7 @@ def write_plots(out: Path, outcome: EvalOutcome) -> list[str]:
             written.append(path.name)
         if "rotation_angle" in series:
             rotation[spec.name] = (times, series["rotation_angle"])
+            desired_speed = series.get("desired_speed", desired_speed)
         path = plot_term_costs(
             out / f"cost_terms_{spec.name}.png", times, series["terms"], title=f"{spec.name}: cost per term"
         )
@@ -486,7 +461,7 @@ def write_plots(out: Path, outcome: EvalOutcome) -> list[str]:
         path = plot_rotation(
             out / "rotation_rolling.png",
             rotation,
-            desired_speed=DESIRED_SPEED,
+            desired_speed=desired_speed,
             title="rolling: ball rotation about each target axis",
         )
         written.append(path.name)
@@ -552,7 +527,8 @@ def duration_text(duration: float | None, tasks: Sequence[str], throws: int) -> 
     """How long the episodes run, in words."""
     if duration is not None:
         return f"{duration:g} s"
-    parts = [f"{DEFAULT_EVAL_DURATION_S:g} s"] if any(t != "catching" for t in tasks) else []
-    if "catching" in tasks:
-        parts.append(f"catching: until all {throws} throws are done")
-    return parts[0] + (f" ({parts[1]})" if len(parts) > 1 else "")
+    eval_options = {"throws": int(throws)}
+    until = {t: get_task_class(t).until_done_text(eval_options) for t in tasks}
+    parts = [f"{DEFAULT_EVAL_DURATION_S:g} s"] if not all(until.values()) else []
+    parts += [f"{t}: {text}" for t, text in until.items() if text]
+    return parts[0] + (f" ({'; '.join(parts[1:])})" if len(parts) > 1 else "")

@@ -1,6 +1,7 @@
 """The one place that maps task names to task classes.
 
-Add a task by importing its class here and adding it to TASKS. `make_task` passes keyword options
+Add a task by importing its class here and adding it to TASKS (or, from outside the package, with
+`register_task`); see docs/extending.md. `make_task` passes keyword options
 through to the class's constructor, rejecting (with a one-line TaskError) options it does not take.
 """
 
@@ -21,6 +22,25 @@ TASKS: dict[str, type[Task]] = {
     "flipping_arm": FlippingArmTask,
     "catching": CatchingTask,
 }
+
+# The task and options that `dexmpc bench` times (and whose lock-step run is the determinism check).
+REFERENCE_TASK: tuple[str, dict[str, object]] = ("rolling", {"axis": "-y"})
+
+
+def register_task(cls: type[Task]) -> type[Task]:
+    """Add a task class under its `name` (usable as a decorator); TaskError if the name is taken
+    by another class or empty."""
+    if not cls.name:
+        raise TaskError(f"task class {cls.__name__} has no name")
+    if TASKS.get(cls.name, cls) is not cls:
+        raise TaskError(f"task name {cls.name!r} is already registered")
+    TASKS[cls.name] = cls
+    return cls
+
+
+def registered_tasks() -> list[str]:
+    """The task names in the order they were registered (the order eval runs and reports them)."""
+    return list(TASKS)
 
 
 def task_names() -> list[str]:

@@ -55,6 +55,7 @@ from dexmpc.planners.predictive_sampling import PlannerConfig
 from dexmpc.runtime.episode import run_task, to_jsonable
 from dexmpc.runtime.spec import RunSpec
 from dexmpc.tasks.registry import get_task_class
+from dexmpc.tuning.score import score_formula, task_score
 from dexmpc.vlm.providers import Completion, ImagePart, Provider, ProviderError, Request, redact
 from dexmpc.vlm.schema import (
     ParsedReply,
@@ -66,23 +67,6 @@ from dexmpc.vlm.schema import (
     term_ranges,
     weights_template,
 )
-
-try:
-    from dexmpc.tuning.score import score_formula, task_score
-except ImportError:  # TODO(lead): remove this fallback once dexmpc/tuning/score.py is committed
-
-    class _Formula:
-        formula = "1 - |rotational_velocity_rad_s - 1| - 0.1 * drops_per_minute"
-
-    def score_formula(task: str) -> Any:  # type: ignore[misc]
-        if task != "rolling":
-            raise ConfigError(f"no score for task {task!r} (dexmpc.tuning.score is missing)")
-        return _Formula()
-
-    def task_score(task: str, metrics: dict) -> float:  # type: ignore[misc]
-        score_formula(task)
-        return 1.0 - abs(float(metrics["rotational_velocity_rad_s"]) - 1.0) - 0.1 * float(metrics["drops_per_minute"])
-
 
 FORMAT_VERSION = 1
 SESSION_FILE = "session.json"
@@ -298,14 +282,12 @@ class Prompts:
         )
         options = session_options(s)
         axis = options.get("axis")
-        notes_file = f"tasks/{s.task}.md"
-        if not (PROMPTS / notes_file).is_file():
-            notes_file = "tasks/flipping.md" if s.task.startswith("flipping") else "tasks/generic.md"
-        height = s.task_options.get("target_height") or getattr(cls, "default_target_height", None)
+        notes_file = f"tasks/{cls.prompt_notes}"
+        height = s.task_options.get("target_height") or cls.target_default("target_height")
         fill = {"axis": axis or "", "target_height_cm": f"{100 * height:g}" if height else "?"}
         notes = string.Template(prompt_text(notes_file)).safe_substitute(fill).strip()
         known = metric_help()
-        lines = [f"- {name}: {known[name]}" for name in known if _metric_applies(s.task, name)]
+        lines = [f"- {name}: {known[name]}" for name in known if name in (cls.metric_names or known)]
         lines.append(f"- task score (higher is better): {score_formula(s.task).formula}")
         task_block = render_prompt(
             "task.md",
@@ -358,18 +340,6 @@ class Prompts:
 
     def repair(self, reasons: list[str]) -> str:
         return render_prompt("repair.md", reasons="\n".join(f"- {r}" for r in reasons))
-
-
-def _metric_applies(task: str, name: str) -> bool:
-    rolling = {"rotational_velocity_rad_s", "drops_per_minute", "drops", "duration_s"}
-    flipping = {"flip_height_m", "flip_height_max_m", "flips_per_minute", "flips", "drops_per_minute", "drops"}
-    if task == "rolling":
-        return name in rolling
-    if task.startswith("flipping"):
-        return name in flipping | {"duration_s"}
-    if task == "catching":
-        return name in {"catch_success_rate", "throws", "catches", "duration_s"}
-    return True
 
 
 def mean_term_costs(per_step: list[dict], terms: tuple[str, ...]) -> dict[str, float]:

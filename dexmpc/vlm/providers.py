@@ -33,6 +33,8 @@ from typing import Any, Protocol
 from urllib.parse import urlsplit, urlunsplit
 
 from dexmpc.cost.weights import ConfigError
+from dexmpc.tasks.base import AdaptGoal
+from dexmpc.tasks.registry import TASKS
 from dexmpc.vlm.schema import TERM_SPECS, TermRange, clip_weights, reply_json_schema, term_ranges
 
 PLACEHOLDER_KEY = "not-needed"  # for local servers that take no key; never a real credential
@@ -531,23 +533,32 @@ def _metric(metrics: dict, key: str, default: float = 0.0) -> float:
     return float(value) if isinstance(value, int | float) and math.isfinite(value) else default
 
 
+def _adapt_goal(task: str) -> AdaptGoal | None:
+    """The task's declared goal for the offline rule (None: an unknown task, or none declared)."""
+    cls = TASKS.get(task)
+    return None if cls is None else cls.adapt_goal
+
+
 def _diagnose(task: str, metrics: dict) -> tuple[bool, list[str], str]:
-    """(goal met, moves to try in order, diagnosis) from one run's metrics."""
+    """(goal met, moves to try in order, diagnosis) from one run's metrics, by the rule the task's
+    `adapt_goal` names."""
     drops = _metric(metrics, "drops_per_minute")
-    if task == "rolling":
+    goal = _adapt_goal(task)
+    rule = goal.rule if goal else None
+    if goal is not None and rule == "rotate":
         omega = _metric(metrics, "rotational_velocity_rad_s")
-        text = f"rolling at {omega:.2f} rad/s (goal 1.0) with {drops:.1f} drops/min (goal <= 1)"
-        if abs(omega - 1.0) <= 0.1 and drops <= 1.0:
+        text = f"rolling at {omega:.2f} rad/s (goal {goal.target:.1f}) with {drops:.1f} drops/min (goal <= 1)"
+        if abs(omega - goal.target) <= 0.1 and drops <= 1.0:
             return True, ["calm"], text
         if omega > 1.2:
             return False, ["calm", "grip"], text
         if drops > 1.0:
             return False, ["grip", "drive", "loosen"], text
         return False, ["drive", "loosen", "grip"], text
-    if task.startswith("flipping"):
+    if goal is not None and rule == "flip":
         height = _metric(metrics, "flip_height_m")
         flips = _metric(metrics, "flips_per_minute")
-        target = 0.10 if "arm" in task else 0.15
+        target = goal.target
         text = (
             f"flips {height * 100:.1f} cm high (goal {target * 100:.0f}), {flips:.0f} flips/min, {drops:.1f} drops/min"
         )
@@ -632,9 +643,14 @@ class OfflineProposer:
 
     @staticmethod
     def _criteria(task: str) -> list[str]:
-        if task == "rolling":
-            return ["mean rotational velocity about the axis within 0.1 of 1.0 rad/s", "at most 1 drop per minute"]
-        if task.startswith("flipping"):
+        goal = _adapt_goal(task)
+        rule = goal.rule if goal else None
+        if goal is not None and rule == "rotate":
+            return [
+                f"mean rotational velocity about the axis within 0.1 of {goal.target:.1f} rad/s",
+                "at most 1 drop per minute",
+            ]
+        if rule == "flip":
             return ["flip height >= 80% of the target", ">= 30 flips per minute", "<= 5 drops per minute"]
         return ["a higher task score than every earlier iteration"]
 
