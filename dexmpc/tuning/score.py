@@ -16,7 +16,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 from dexmpc.cost.weights import ConfigError
-from dexmpc.tasks.registry import TASKS, get_task_class
+from dexmpc.tasks.base import TaskError
+from dexmpc.tasks.registry import get_task_class, registered_tasks
 
 
 @dataclass(frozen=True)
@@ -28,12 +29,15 @@ class ScoreFormula:
 
 
 def scored_tasks() -> list[str]:
-    return sorted(name for name, cls in TASKS.items() if cls.score_formula is not None)
+    return sorted(name for name in registered_tasks() if get_task_class(name).score_formula is not None)
 
 
 def score_formula(task: str) -> ScoreFormula:
     """The task's declared score; ConfigError (one line) for a task without one."""
-    cls = get_task_class(task) if task in TASKS else None
+    try:
+        cls = get_task_class(task)
+    except TaskError:
+        cls = None
     if cls is None or cls.score_formula is None:
         raise ConfigError(f"no search score for task {task!r}; scored tasks: {', '.join(scored_tasks())}")
     return ScoreFormula(task, cls.score, cls.score_formula, cls.score_metrics)

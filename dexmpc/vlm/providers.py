@@ -33,8 +33,8 @@ from typing import Any, Protocol
 from urllib.parse import urlsplit, urlunsplit
 
 from dexmpc.cost.weights import ConfigError
-from dexmpc.tasks.base import AdaptGoal
-from dexmpc.tasks.registry import TASKS
+from dexmpc.tasks.base import AdaptGoal, TaskError
+from dexmpc.tasks.registry import get_task_class
 from dexmpc.vlm.schema import TERM_SPECS, TermRange, clip_weights, reply_json_schema, term_ranges
 
 PLACEHOLDER_KEY = "not-needed"  # for local servers that take no key; never a real credential
@@ -535,8 +535,10 @@ def _metric(metrics: dict, key: str, default: float = 0.0) -> float:
 
 def _adapt_goal(task: str) -> AdaptGoal | None:
     """The task's declared goal for the offline rule (None: an unknown task, or none declared)."""
-    cls = TASKS.get(task)
-    return None if cls is None else cls.adapt_goal
+    try:
+        return get_task_class(task).adapt_goal
+    except TaskError:
+        return None
 
 
 def _diagnose(task: str, metrics: dict) -> tuple[bool, list[str], str]:
