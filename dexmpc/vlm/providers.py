@@ -546,8 +546,7 @@ def _diagnose(task: str, metrics: dict) -> tuple[bool, list[str], str]:
     `adapt_goal` names."""
     drops = _metric(metrics, "drops_per_minute")
     goal = _adapt_goal(task)
-    rule = goal.rule if goal else None
-    if goal is not None and rule == "rotate":
+    if goal is not None and goal.rule == "rotate":
         omega = _metric(metrics, "rotational_velocity_rad_s")
         text = f"rolling at {omega:.2f} rad/s (goal {goal.target:.1f}) with {drops:.1f} drops/min (goal <= 1)"
         if abs(omega - goal.target) <= 0.1 and drops <= 1.0:
@@ -557,7 +556,7 @@ def _diagnose(task: str, metrics: dict) -> tuple[bool, list[str], str]:
         if drops > 1.0:
             return False, ["grip", "drive", "loosen"], text
         return False, ["drive", "loosen", "grip"], text
-    if goal is not None and rule == "flip":
+    if goal is not None and goal.rule == "flip":
         height = _metric(metrics, "flip_height_m")
         flips = _metric(metrics, "flips_per_minute")
         target = goal.target
@@ -646,13 +645,12 @@ class OfflineProposer:
     @staticmethod
     def _criteria(task: str) -> list[str]:
         goal = _adapt_goal(task)
-        rule = goal.rule if goal else None
-        if goal is not None and rule == "rotate":
+        if goal is not None and goal.rule == "rotate":
             return [
                 f"mean rotational velocity about the axis within 0.1 of {goal.target:.1f} rad/s",
                 "at most 1 drop per minute",
             ]
-        if rule == "flip":
+        if goal is not None and goal.rule == "flip":
             return ["flip height >= 80% of the target", ">= 30 flips per minute", "<= 5 drops per minute"]
         return ["a higher task score than every earlier iteration"]
 
