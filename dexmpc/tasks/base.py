@@ -105,6 +105,7 @@ class Task(ABC):
     description: ClassVar[str | None] = None  # the task in words, for a VLM (the paper's Sec. III-C)
     prompt_notes: ClassVar[str] = "generic.md"  # notes for the VLM, in dexmpc/vlm/prompts/tasks/
     adapt_goal: ClassVar[AdaptGoal | None] = None  # None: the offline proposer searches at random
+    option_choices: ClassVar[dict[str, tuple]] = {}  # per option with its own defaults, its values
 
     def __init_subclass__(cls, **kwargs: object) -> None:
         super().__init_subclass__(**kwargs)

@@ -7,6 +7,7 @@ about the axis (as the paper does on hardware), so the planner always chases a r
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import ClassVar
 
 import numpy as np
 
@@ -46,6 +47,7 @@ def parse_axis(text: str) -> str:
 class RollingTask(Task):
     name = "rolling"
     defaults_file = DEFAULTS_DIR / "rolling.toml"  # per-axis weights and planner in its [axis."..."] tables
+    option_choices: ClassVar[dict[str, tuple]] = {"axis": tuple(AXES)}  # the options with their own defaults
     metric_names = ("rotational_velocity_rad_s", "drops_per_minute", "drops", "duration_s")
     # 1.0 = the target speed and no drops; one drop per minute costs as much as 0.1 rad/s of speed error
     score_formula = f"1 - |rotational_velocity_rad_s - {DESIRED_SPEED:g}| - {DROP_PENALTY:g} * drops_per_minute"
