@@ -74,11 +74,12 @@ def _load_example(monkeypatch: pytest.MonkeyPatch) -> type[Task]:
 
 def test_the_docs_example_task_registers_and_runs_a_one_second_episode(monkeypatch):
     from dexmpc.runtime.episode import run_task
+    from dexmpc.runtime.spec import RunSpec
     from dexmpc.tuning.score import task_score
 
     cls = _load_example(monkeypatch)
     assert registry.get_task_class("hold_still") is cls
-    result, _ = run_task("hold_still", axis=None, duration=1.0, seed=0, nthread=1)
+    result, _ = run_task(RunSpec("hold_still", duration=1.0, seed=0, nthread=1))
     assert tuple(result["metrics"]) == cls.metric_names
     assert result["config"]["cost"]["weights"]["hold_ball"] == 30.0  # from hold_still.toml
     assert task_score("hold_still", result["metrics"]) == cls.score(result["metrics"])

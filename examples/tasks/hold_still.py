@@ -1,6 +1,6 @@
 """Hold the ball still in the palm: the smallest complete dexmpc task (see docs/extending.md).
 
-Importing this module registers the task as "hold_still"; then `run_task("hold_still", ...)`,
+Importing this module registers the task as "hold_still"; then `run_task(RunSpec("hold_still", ...))`,
 `dexmpc eval`, `dexmpc search` and `dexmpc adapt` can use it like a shipped task.
 """
 
