@@ -6,6 +6,8 @@
     dexmpc eval [--tasks rolling,flipping,flipping_arm,catching] [--duration 600] [--seed 0] [--out DIR]
                 [--workers N] [--weights TASK=FILE ...] [--throws 100]
     dexmpc bench planner [--json out.json] [--ks 10,32,64] [--horizon 25] [--iterations 60]
+    dexmpc bench tracker [--frames 10000] [--seed 0] [--occlusion 0.5] [--outliers 0.3] [--noise-mm 0.5]
+                         [--max-speed 3] [--json out.json]
 
 Exit codes: 0 ok; 1 a run that failed (the plant's simulation kept diverging, an eval episode
 failed, the video could not be written); 2 bad input (one line ``dexmpc: error: ...`` on stderr,
@@ -45,10 +47,12 @@ from dexmpc.cost.weights import ConfigError
 from dexmpc.models.official import ModelLoadError
 from dexmpc.planners.predictive_sampling import PlannerConfig
 from dexmpc.runtime.bench import bench_planner
+from dexmpc.runtime.bench_tracker import bench_tracker
 from dexmpc.runtime.closed_loop import PlantDiverged
 from dexmpc.runtime.episode import EpisodeInterrupted, run_task
 from dexmpc.runtime.outputs import check_output_path, interrupts_held, write_json
 from dexmpc.runtime.spec import RunSpec
+from dexmpc.sensing.markers import MarkerNoise
 from dexmpc.tasks.base import TaskError
 from dexmpc.tasks.registry import task_names
 from dexmpc.tasks.registry import task_options as accepted_task_options
@@ -218,6 +222,45 @@ def build_parser() -> argparse.ArgumentParser:
         help="closed-loop seconds before timing, for a realistic state (default: 2)",
     )
     planner.set_defaults(func=_cmd_bench_planner)
+    tracker = benches.add_parser(
+        "tracker",
+        help="motion-capture ball tracker: centre error, no-fit fraction, time per frame",
+        description=(
+            "Track a ball moving through a workspace from synthetic marker frames (28 markers, noise, "
+            "occlusion, ghost points) with the RANSAC sphere fit and Kalman filter; report the centre error."
+        ),
+        allow_abbrev=False,
+    )
+    tracker.add_argument(
+        "--frames", type=integer(1, 10_000_000), default=10_000, help="frames at 100 Hz (default: 10000)"
+    )
+    tracker.add_argument("--seed", type=seed, default=0, help="random seed (default: 0)")
+    tracker.add_argument(
+        "--occlusion",
+        type=fraction(what="occluded fraction"),
+        default=0.5,
+        help="share of the markers hidden by the palm, in [0, 1) (default: 0.5)",
+    )
+    tracker.add_argument(
+        "--outliers",
+        type=fraction(what="outlier fraction"),
+        default=0.3,
+        help="share of the returned points that are ghosts, in [0, 1) (default: 0.3)",
+    )
+    tracker.add_argument(
+        "--noise-mm",
+        type=number(allow_zero=True, what="noise in mm", high=50.0),
+        default=0.5,
+        help="per-marker position noise std in mm (default: 0.5)",
+    )
+    tracker.add_argument(
+        "--max-speed",
+        type=number(allow_zero=True, what="speed in m/s", high=100.0),
+        default=3.0,
+        help="largest ball speed in m/s (default: 3)",
+    )
+    tracker.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    tracker.set_defaults(func=_cmd_bench_tracker)
     search_cmd.add_parser(commands)
     adapt_cmd.add_parser(commands)
     eval_cmd.add_parser(commands)
@@ -426,6 +469,54 @@ def _cmd_bench_planner(args: argparse.Namespace) -> int:
             on_progress=status,
         )
     _print_bench(result, Console())
+    if args.json:
+        write_json(args.json, result)
+    return 0
+
+
+def _print_bench_tracker(result: dict, console: Console) -> None:
+    settings, noise = result["settings"], result["settings"]["noise"]
+    console.print(
+        f"tracker: {settings['frames']} frames at {settings['rate_hz']:g} Hz, seed {settings['seed']}, "
+        f"occlusion {noise.occluded_fraction:g}, outliers {noise.outlier_fraction:g}, "
+        f"noise {noise.noise_std_m * 1e3:g} mm, speeds up to {settings['max_speed_mps']:g} m/s",
+        highlight=False,
+    )
+    table = Table(show_header=True, header_style="bold")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for name in (
+        "error_mm_mean",
+        "error_mm_std",
+        "error_mm_median",
+        "error_mm_p99",
+        "error_mm_max",
+        "no_fit_fraction",
+        "filtered_error_mm_mean",
+        "velocity_error_mps_median",
+        "points_per_frame_mean",
+        "time_per_frame_ms",
+        "time_per_frame_ms_p99",
+    ):
+        table.add_row(name, _fmt(result[name]))
+    console.print(table)
+    target = result["target"]
+    verdict = "meets" if result["meets_target"] else "misses"
+    console.print(
+        f"{verdict} the target: mean < {target['error_mm_mean_below']:g} mm, std < {target['error_mm_std_below']:g} mm"
+    )
+
+
+def _cmd_bench_tracker(args: argparse.Namespace) -> int:
+    check_output_path(args.json, "JSON")
+    noise = MarkerNoise(
+        noise_std_m=args.noise_mm / 1e3, occluded_fraction=args.occlusion, outlier_fraction=args.outliers
+    )
+    with _status(Console(stderr=True), "benchmarking") as status:
+        result = bench_tracker(
+            frames=args.frames, seed=args.seed, noise=noise, max_speed=args.max_speed, on_progress=status
+        )
+    _print_bench_tracker(result, Console())
     if args.json:
         write_json(args.json, result)
     return 0
