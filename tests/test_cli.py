@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -11,9 +12,11 @@ from pathlib import Path
 import pytest
 from conftest import one_error_line
 
-from dexmpc.cli.main import _join_dashed_values, build_parser, main
+from dexmpc.cli.argtypes import field_limits
+from dexmpc.cli.main import PLANNER_FLAGS, UsageError, _join_dashed_values, build_parser, main
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.scene import build_scene
+from dexmpc.planners.predictive_sampling import PlannerConfig
 from dexmpc.runtime.closed_loop import ClosedLoop
 from dexmpc.runtime.episode import run_task
 from dexmpc.runtime.spec import RunSpec
@@ -277,6 +280,36 @@ def test_planner_flags_override_the_task_defaults(tmp_path):
         "num_knots": 3,
         "order": 1,
     }
+
+
+NUMERIC_PLANNER_FLAGS = [(flag, field) for flag, field in PLANNER_FLAGS.items() if flag != "shared_actuators"]
+
+
+def _parse_planner_flag(flag: str, value: float) -> object:
+    args = build_parser().parse_args(["run", "rolling", f"--{flag.replace('_', '-')}={value!r}"])
+    return getattr(args, flag)
+
+
+@pytest.mark.parametrize(("flag", "field"), NUMERIC_PLANNER_FLAGS)
+def test_planner_flag_limits_are_the_config_fields_limits(flag, field):
+    """Each end: an inclusive limit parses, the next value beyond it (or an exclusive limit) does not."""
+    info = PlannerConfig.model_fields[field]
+    limits = field_limits(info)
+    assert ("ge" in limits or "gt" in limits) and ("le" in limits or "lt" in limits)
+    for key, bound in limits.items():
+        outward = -1 if key in ("ge", "gt") else 1
+        if key in ("ge", "le"):
+            assert _parse_planner_flag(flag, bound) == bound
+            bound = bound + outward if info.annotation is int else math.nextafter(bound, outward * math.inf)
+        with pytest.raises(UsageError):
+            _parse_planner_flag(flag, bound)
+
+
+@pytest.mark.parametrize(("flag", "field"), NUMERIC_PLANNER_FLAGS)
+def test_planner_flag_help_is_the_config_fields_description(flag, field):
+    run = build_parser()._subparsers._group_actions[0].choices["run"]
+    (action,) = [a for a in run._actions if a.dest == flag]
+    assert action.help == PlannerConfig.model_fields[field].description
 
 
 def test_iterations_flag_plans_several_times_per_control_step(tmp_path):

@@ -6,6 +6,8 @@ import argparse
 import math
 from collections.abc import Callable
 
+from pydantic.fields import FieldInfo
+
 from dexmpc.runtime.spec import MAX_DURATION_S
 
 
@@ -31,18 +33,6 @@ def number(*, allow_zero: bool = False, what: str = "number", high: float | None
     return parse
 
 
-def fraction(*, what: str = "fraction") -> Callable[[str], float]:
-    """A float in [0, 1)."""
-
-    def parse(text: str) -> float:
-        value = _float(text)
-        if not 0.0 <= value < 1.0:  # also rejects nan
-            raise argparse.ArgumentTypeError(f"{what} must be in [0, 1) (got {text!r})")
-        return value
-
-    return parse
-
-
 def integer(low: int, high: int | None = None) -> Callable[[str], int]:
     """An int in [low, high] (no upper bound when high is None)."""
 
@@ -57,6 +47,59 @@ def integer(low: int, high: int | None = None) -> Callable[[str], int]:
         return value
 
     return parse
+
+
+def field_limits(field: FieldInfo) -> dict[str, float]:
+    """A pydantic field's numeric limits from its Field(ge=, gt=, le=, lt=), e.g. {"ge": 0, "lt": 1}."""
+    limits: dict[str, float] = {}
+    for constraint in field.metadata:
+        for key in ("ge", "gt", "le", "lt"):
+            value = getattr(constraint, key, None)
+            if value is not None:
+                limits[key] = value
+    return limits
+
+
+def interval(
+    *,
+    ge: float | None = None,
+    gt: float | None = None,
+    le: float | None = None,
+    lt: float | None = None,
+    what: str = "number",
+) -> Callable[[str], float]:
+    """A finite float within the given limits (pydantic's names: ge, gt, le, lt)."""
+    low, high = ge if gt is None else gt, le if lt is None else lt
+    shown = (
+        f"{'[' if gt is None else '('}{'-inf' if low is None else f'{low:g}'}, "
+        f"{'inf' if high is None else f'{high:g}'}{']' if lt is None else ')'}"
+    )
+
+    def parse(text: str) -> float:
+        value = _float(text)
+        inside = (
+            math.isfinite(value)
+            and (ge is None or value >= ge)
+            and (gt is None or value > gt)
+            and (le is None or value <= le)
+            and (lt is None or value < lt)
+        )
+        if not inside:
+            raise argparse.ArgumentTypeError(f"must be a finite {what} in {shown} (got {text!r})")
+        return value
+
+    return parse
+
+
+def from_field(field: FieldInfo, *, what: str = "number") -> Callable[[str], float] | Callable[[str], int]:
+    """The argparse type of a pydantic float field, or of an int field with a lower limit: the field's
+    limits, so the flag and the model agree."""
+    limits = field_limits(field)
+    if field.annotation is int:
+        low = limits["ge"] if "ge" in limits else limits["gt"] + 1
+        high = limits["le"] if "le" in limits else limits["lt"] - 1 if "lt" in limits else None
+        return integer(int(low), None if high is None else int(high))
+    return interval(**limits, what=what)
 
 
 def point3(text: str) -> tuple[float, float, float]:

@@ -36,7 +36,7 @@ from rich.table import Table
 from dexmpc.cli import PROG, adapt_cmd, eval_cmd, search_cmd
 from dexmpc.cli.argtypes import (
     duration_seconds,
-    fraction,
+    from_field,
     integer,
     non_negative_seconds,
     number,
@@ -63,14 +63,17 @@ EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
 EXIT_TERMINATED = 143  # 128 + SIGTERM
 
-K_LIMITS = (
-    PlannerConfig.model_fields["num_samples"].metadata[0].ge,
-    PlannerConfig.model_fields["num_samples"].metadata[1].le,
-)
-HORIZON_LIMITS = (
-    PlannerConfig.model_fields["horizon"].metadata[0].ge,
-    PlannerConfig.model_fields["horizon"].metadata[1].le,
-)
+# `dexmpc run --flag` (dest) -> PlannerConfig field; each flag's type (limits) and help come from the field
+PLANNER_FLAGS = {
+    "order": "order",
+    "knots": "num_knots",
+    "samples": "num_samples",
+    "horizon": "horizon",
+    "sigma": "sigma",
+    "plan_iterations": "iterations",
+    "noise_correlation": "noise_correlation",
+    "shared_actuators": "shared_noise_actuators",  # names, resolved against the model by run_task
+}
 
 
 class UsageError(Exception):
@@ -86,7 +89,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _ks(text: str) -> list[int]:
-    parse = integer(*K_LIMITS)
+    parse = from_field(PlannerConfig.model_fields["num_samples"])
     parts = [p.strip() for p in text.split(",") if p.strip()]
     if not parts:
         raise argparse.ArgumentTypeError("give at least one K, e.g. 10,32,64")
@@ -165,21 +168,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--weights", metavar="FILE", help="weights TOML merged over the task's defaults")
     run.add_argument("--nthread", type=integer(1), help="rollout threads (default: CPU count)")
     plan = run.add_argument_group("planner (default: the task's, Table I unless tuned; see the README)")
-    plan.add_argument("--order", type=integer(0, 3), help="spline order O: 0 zero-order hold .. 3 cubic")
-    plan.add_argument("--knots", type=integer(1, 64), help="spline knots S")
-    plan.add_argument("--samples", type=integer(1, 4096), help="candidates K (the nominal + K-1 samples)")
-    plan.add_argument("--horizon", type=integer(1, 2000), help="rollout steps T")
-    plan.add_argument(
-        "--sigma", type=number(allow_zero=True, what="noise scale"), help="noise, x half the control range"
-    )
-    plan.add_argument(
-        "--plan-iterations", type=integer(1, 64), help="lock-step planner iterations per 1/30 s control period"
-    )
-    plan.add_argument(
-        "--noise-correlation",
-        type=fraction(what="noise correlation"),
-        help="share of the noise variance drawn in common by the shared actuators, in [0, 1)",
-    )
+    for flag, name in PLANNER_FLAGS.items():
+        if flag == "shared_actuators":  # actuator names, not the field's indices: its own flag, below
+            continue
+        field = PlannerConfig.model_fields[name]
+        plan.add_argument(f"--{flag.replace('_', '-')}", type=from_field(field), help=field.description)
     plan.add_argument(
         "--shared-actuators",
         metavar="NAMES",
@@ -206,7 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     planner.add_argument("--json", metavar="PATH", help="write the results as JSON")
     planner.add_argument("--ks", type=_ks, default=[10, 32, 64], help="candidate counts K (default: 10,32,64)")
-    planner.add_argument("--horizon", type=integer(*HORIZON_LIMITS), default=25, help="steps T (default: 25)")
+    horizon = from_field(PlannerConfig.model_fields["horizon"])
+    planner.add_argument("--horizon", type=horizon, default=25, help="steps T (default: 25)")
     planner.add_argument("--iterations", type=integer(1), default=60, help="timed iterations per K (default: 60)")
     planner.add_argument("--nthread", type=integer(1), help="rollout threads (default: CPU count)")
     planner.add_argument(
@@ -381,19 +375,6 @@ def _run_task_options(args: argparse.Namespace) -> dict:
             users = [name for name in task_names() if option in accepted_task_options(name)]
             raise TaskError(f"{flag} applies only to {' and '.join(users) or 'no task'} (not {args.task!r})")
     return {o: getattr(args, o) for o in RUN_TASK_FLAGS if o != "axis" and getattr(args, o) is not None}
-
-
-# --flag -> PlannerConfig field
-PLANNER_FLAGS = {
-    "order": "order",
-    "knots": "num_knots",
-    "samples": "num_samples",
-    "horizon": "horizon",
-    "sigma": "sigma",
-    "plan_iterations": "iterations",
-    "noise_correlation": "noise_correlation",
-    "shared_actuators": "shared_noise_actuators",  # names, resolved against the model by run_task
-}
 
 
 def _planner_overrides(args: argparse.Namespace) -> dict:

@@ -32,23 +32,27 @@ class PlannerConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    order: int = Field(0, ge=0, le=3)
-    num_knots: int = Field(5, ge=1, le=64)
-    num_samples: int = Field(10, ge=1, le=4096)
-    horizon: int = Field(25, ge=1, le=2000)
-    sigma: float = Field(0.1, ge=0.0, le=10.0)
+    order: int = Field(0, ge=0, le=3, description="spline order O: 0 zero-order hold .. 3 cubic")
+    num_knots: int = Field(5, ge=1, le=64, description="spline knots S")
+    num_samples: int = Field(10, ge=1, le=4096, description="candidates K (the nominal + K-1 samples)")
+    horizon: int = Field(25, ge=1, le=2000, description="rollout steps T")
+    sigma: float = Field(0.1, ge=0.0, le=10.0, description="noise, x half the control range")
     # Lock-step planner iterations per 1/30 s control period. MuJoCo MPC (and our real-time mode)
     # iterates as fast as it can, several times per control period (real-time mode here: ~5 for
     # K=10, T=25 on 2 cores), so 1 understates what a real-time planner does; Table I says nothing.
-    iterations: int = Field(1, ge=1, le=64)
+    iterations: int = Field(1, ge=1, le=64, description="lock-step planner iterations per 1/30 s control period")
     # Fraction rho of each knot's noise variance shared by all actuators: noise = sqrt(1 - rho) *
     # independent + sqrt(rho) * one common N(0, 1) per candidate and knot, so every actuator's
     # marginal noise is unchanged. 0 is mjpc's independent noise. Why: a motion that needs many
     # actuators to move together (a four-finger flick) is almost never drawn independently.
-    noise_correlation: float = Field(0.0, ge=0.0, lt=1.0)
+    noise_correlation: float = Field(
+        0.0, ge=0.0, lt=1.0, description="share of the noise variance drawn in common by the shared actuators"
+    )
     # Which actuators (indices) take part in the shared draw; None: all. The others keep their
     # independent noise (e.g. a flick of the four fingers without the thumb swinging with it).
-    shared_noise_actuators: tuple[Annotated[int, Field(ge=0)], ...] | None = None
+    shared_noise_actuators: tuple[Annotated[int, Field(ge=0)], ...] | None = Field(
+        None, description="actuators in the shared draw (indices; None: all)"
+    )
 
     @field_validator("shared_noise_actuators")
     @classmethod
