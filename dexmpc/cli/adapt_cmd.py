@@ -21,15 +21,12 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from dexmpc.cli import PROG
+from dexmpc.cli import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, PROG
 from dexmpc.cli.argtypes import SEED_LIMIT, integer, number, seed
 from dexmpc.cost.weights import ConfigError
 from dexmpc.runtime.episode import EpisodeInterrupted
 from dexmpc.tasks.registry import get_task_class, task_names
 
-EXIT_PROVIDER = 1
-EXIT_USAGE = 2
-EXIT_INTERRUPTED = 130
 EXIT_CODES_HELP = (
     "exit codes: 0 done (a bad reply is repaired once, else the previous weights are kept); "
     "1 the provider gave no usable answer after retries, or two unreadable HTTP bodies in a row "
@@ -237,7 +234,7 @@ def run(args: argparse.Namespace) -> int:
         _say(f"error: {exc}")
         if not exc.fatal:
             _say(how_to_continue())
-        return EXIT_USAGE if exc.fatal else EXIT_PROVIDER
+        return EXIT_USAGE if exc.fatal else EXIT_FAILED
     except (EpisodeInterrupted, KeyboardInterrupt):
         _say(f"interrupted; {how_to_continue()}")
         return EXIT_INTERRUPTED

@@ -19,7 +19,7 @@ import sys
 from rich.console import Console
 from rich.table import Table
 
-from dexmpc.cli import PROG
+from dexmpc.cli import EXIT_FAILED, EXIT_INTERRUPTED, PROG
 from dexmpc.cli.argtypes import duration_seconds, integer, seed
 from dexmpc.runtime.evaluate import (
     DEFAULT_EVAL_DURATION_S,
@@ -37,8 +37,6 @@ from dexmpc.runtime.evaluate import (
 from dexmpc.runtime.outputs import interrupts_held
 from dexmpc.runtime.over_seeds import parse_seeds
 
-EXIT_FAILED = 1
-EXIT_INTERRUPTED = 130
 DEFAULT_OUT = os.path.join("runs", "eval")
 
 

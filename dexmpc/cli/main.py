@@ -33,7 +33,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from dexmpc.cli import PROG, adapt_cmd, eval_cmd, search_cmd
+from dexmpc.cli import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_TERMINATED, EXIT_USAGE, PROG, adapt_cmd, eval_cmd, search_cmd
 from dexmpc.cli.argtypes import (
     duration_seconds,
     from_field,
@@ -57,11 +57,6 @@ from dexmpc.tasks.base import TaskError
 from dexmpc.tasks.registry import task_names
 from dexmpc.tasks.registry import task_options as accepted_task_options
 from dexmpc.text import one_line
-
-EXIT_FAILED = 1
-EXIT_USAGE = 2
-EXIT_INTERRUPTED = 130
-EXIT_TERMINATED = 143  # 128 + SIGTERM
 
 # `dexmpc run --flag` (dest) -> PlannerConfig field; each flag's type (limits) and help come from the field
 PLANNER_FLAGS = {

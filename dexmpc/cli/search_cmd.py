@@ -19,13 +19,12 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from dexmpc.cli import PROG
+from dexmpc.cli import EXIT_INTERRUPTED, PROG
 from dexmpc.cli.argtypes import duration_seconds, integer, non_negative_seconds, seed
 from dexmpc.tasks.registry import get_task_class
 from dexmpc.tuning.search import SearchInterrupted, SearchSettings, run_search
 from dexmpc.tuning.space import default_space_path, load_space
 
-EXIT_INTERRUPTED = 130
 STRATEGIES = ("grid", "cmaes", "tpe", "random")
 
 
