@@ -37,3 +37,17 @@ def test_every_module_imports_first_in_a_fresh_interpreter():
         timeout=120,
     )
     assert done.returncode == 0, done.stdout + done.stderr[-2000:]
+
+
+def test_only_the_command_line_imports_the_command_line():
+    """dexmpc.cli sits on top: no other module (vlm, tuning, runtime ...) imports it, so the library
+    works without argparse types and a cli change cannot break it."""
+    modules = pkgutil.walk_packages(dexmpc.__path__, "dexmpc.")
+    names = [m.name for m in modules if not m.name.startswith("dexmpc.cli") and not m.name.endswith("__main__")]
+    script = "import importlib, sys\nfor name in sys.argv[1:]: importlib.import_module(name)\n"
+    script += "print(sorted(m for m in sys.modules if m.startswith('dexmpc.cli')))"
+    done = subprocess.run(
+        [sys.executable, "-c", script, *names], cwd=REPO_ROOT, capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "[]"

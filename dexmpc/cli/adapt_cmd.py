@@ -22,9 +22,10 @@ from rich.console import Console
 from rich.table import Table
 
 from dexmpc.cli import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, PROG
-from dexmpc.cli.argtypes import SEED_LIMIT, integer, number, seed
+from dexmpc.cli.argtypes import integer, number, seed
 from dexmpc.cost.weights import ConfigError
 from dexmpc.runtime.episode import EpisodeInterrupted
+from dexmpc.runtime.spec import SEED_LIMIT
 from dexmpc.tasks.registry import get_task_class, task_names
 
 EXIT_CODES_HELP = (

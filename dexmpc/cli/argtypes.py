@@ -8,7 +8,7 @@ from collections.abc import Callable
 
 from pydantic.fields import FieldInfo
 
-from dexmpc.runtime.spec import MAX_DURATION_S
+from dexmpc.runtime.spec import MAX_DURATION_S, SEED_LIMIT
 
 
 def _float(text: str) -> float:
@@ -109,9 +109,6 @@ def point3(text: str) -> tuple[float, float, float]:
     if len(values) != 3 or not all(math.isfinite(v) for v in values):
         raise argparse.ArgumentTypeError(f"must be three finite numbers X,Y,Z (got {text!r})")
     return (values[0], values[1], values[2])
-
-
-SEED_LIMIT = 2**32  # numpy's and Optuna's seeds: 0 .. 2**32 - 1
 
 
 def seed(text: str) -> int:

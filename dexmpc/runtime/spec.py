@@ -17,6 +17,7 @@ from dexmpc.tasks.registry import get_task_class
 
 DEFAULT_DURATION_S = 120.0  # simulated seconds when neither the caller nor the task says
 MAX_DURATION_S = 24 * 3600.0  # simulated seconds; longer is a typo, not an experiment
+SEED_LIMIT = 2**32  # a run's seed: 0 .. 2**32 - 1, what numpy's and Optuna's seeds take
 
 
 @dataclass(frozen=True)

@@ -48,12 +48,11 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from dexmpc.cli.argtypes import SEED_LIMIT
 from dexmpc.cost.weights import ConfigError, CostConfig
 from dexmpc.models.scene import SceneOptions
 from dexmpc.planners.predictive_sampling import PlannerConfig
 from dexmpc.runtime.episode import run_task, to_jsonable
-from dexmpc.runtime.spec import RunSpec
+from dexmpc.runtime.spec import SEED_LIMIT, RunSpec
 from dexmpc.tasks.registry import get_task_class
 from dexmpc.tuning.score import score_formula, task_score
 from dexmpc.vlm.providers import Completion, ImagePart, Provider, ProviderError, Request, redact
