@@ -635,6 +635,14 @@ def test_an_unreadable_body_comes_back_as_a_one_line_problem(kind, case):
     assert completion.problem.startswith("HTTP 200 with") and "\n" not in completion.problem
 
 
+@pytest.mark.parametrize("kind", KINDS)
+def test_an_unreadable_body_echoing_the_api_key_is_redacted_in_the_problem(kind):
+    key = OPENAI_KEY if kind == "openai" else ANTHROPIC_KEY
+    with VLMServer([Step(raw_body=f"bad gateway\n  for key {key}".encode())]) as server:
+        completion = _provider(kind, server).complete(_frames_request(0, 0))
+    assert completion.problem.endswith("bad gateway for key [redacted]")
+
+
 @pytest.mark.parametrize("case", sorted(UNREADABLE))
 @pytest.mark.parametrize("kind", KINDS)
 def test_an_unreadable_body_is_repaired_like_a_bad_reply(kind, case, fake_run, tmp_path):

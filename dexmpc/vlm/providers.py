@@ -35,6 +35,7 @@ from urllib.parse import urlsplit, urlunsplit
 from dexmpc.cost.weights import ConfigError
 from dexmpc.tasks.base import AdaptGoal, TaskError
 from dexmpc.tasks.registry import get_task_class
+from dexmpc.text import one_line
 from dexmpc.vlm.schema import TERM_SPECS, TermRange, clip_weights, reply_json_schema, term_ranges
 
 PLACEHOLDER_KEY = "not-needed"  # for local servers that take no key; never a real credential
@@ -176,8 +177,8 @@ def _api_key(env_name: str, base_url: str | None, provider: str) -> str:
 
 
 def _one_line(text: object, limit: int = 300) -> str:
-    out = redact(" ".join(str(text).split()))
-    return out if len(out) <= limit else out[: limit - 3] + "..."
+    """An error's text for a message: one line, API keys redacted."""
+    return one_line(redact(str(text)), limit)
 
 
 def _sdk_error(exc: Exception, sdk: Any, provider: str) -> ProviderError:
