@@ -560,6 +560,26 @@ def test_default_variants_are_rolling_s_six_axes():
     assert default_variants("rolling") == [{"axis": axis} for axis in AXES]
 
 
+@pytest.fixture
+def undeclared_arm_task(monkeypatch):
+    """A registered task named like an arm task, declaring neither tunable_terms nor option_choices of
+    its own (rolling's axis option and defaults_for(axis=...) without rolling's option_choices)."""
+    from dexmpc.tasks.registry import TASKS
+    from dexmpc.tasks.rolling import RollingTask
+
+    cls = type("UndeclaredArmTask", (RollingTask,), {"name": "undeclared_arm", "option_choices": {}})
+    monkeypatch.setitem(TASKS, cls.name, cls)
+    return cls.name
+
+
+def test_an_arm_named_task_gets_the_arm_weight_only_by_declaring_it(undeclared_arm_task):
+    assert "panda_actuator" not in task_terms(undeclared_arm_task)
+
+
+def test_a_task_without_option_choices_has_one_default_variant(undeclared_arm_task):
+    assert default_variants(undeclared_arm_task) == [{}]
+
+
 @pytest.mark.parametrize("task", ["rolling", "flipping", "flipping_arm", "catching"])
 def test_search_space_values_and_bounds_lie_inside_the_task_ranges(task):
     from dexmpc.tuning.space import default_space_path, load_space

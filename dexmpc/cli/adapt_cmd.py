@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import json
 import sys
 from pathlib import Path
 
@@ -27,6 +28,8 @@ from dexmpc.cost.weights import ConfigError
 from dexmpc.runtime.episode import EpisodeInterrupted
 from dexmpc.runtime.spec import SEED_LIMIT
 from dexmpc.tasks.registry import get_task_class, task_names
+from dexmpc.vlm.adapt import Adaptation, AdaptSettings, resume_settings
+from dexmpc.vlm.providers import ProviderError, make_provider
 
 EXIT_CODES_HELP = (
     "exit codes: 0 done (a bad reply is repaired once, else the previous weights are kept); "
@@ -129,8 +132,6 @@ def _say(message: str) -> None:
 
 
 def _settings(args: argparse.Namespace, out_dir: Path):
-    from dexmpc.vlm.adapt import AdaptSettings, resume_settings
-
     given = {field: getattr(args, dest) for dest, field in _SESSION_OPTIONS.items()}
     given["stop_on_success"] = False if args.keep_going else None
     if args.resume and (out_dir / "session.json").is_file():
@@ -146,13 +147,9 @@ def _settings(args: argparse.Namespace, out_dir: Path):
 
 
 def _provider(args: argparse.Namespace, out_dir: Path, seed: int):
-    from dexmpc.vlm.providers import make_provider
-
     name, model, base_url = args.provider, args.model, args.base_url
     session = out_dir / "session.json"
     if args.resume and session.is_file():
-        import json
-
         saved = json.loads(session.read_text()).get("proposer", {})
         name = name or saved.get("provider")
         model = model or (saved.get("model") if name == saved.get("provider") else None)
@@ -206,9 +203,6 @@ def _print_summary(summary: dict, out_dir: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dexmpc.vlm.adapt import Adaptation
-    from dexmpc.vlm.providers import ProviderError
-
     if args.resume and not args.out:
         raise ConfigError("--resume needs --out DIR (the session folder to continue)")
     if args.out:

@@ -56,6 +56,7 @@ from dexmpc.runtime.spec import SEED_LIMIT, RunSpec
 from dexmpc.tasks.registry import get_task_class
 from dexmpc.tuning.score import score_formula, task_score
 from dexmpc.vlm.providers import Completion, ImagePart, Provider, ProviderError, Request, redact
+from dexmpc.vlm.report import write_report
 from dexmpc.vlm.schema import (
     ParsedReply,
     baseline_weights,
@@ -362,7 +363,7 @@ def format_term_costs(costs: dict[str, float]) -> str:
 
 def encode_frames(frames: list[np.ndarray], settings: AdaptSettings, folder: Path) -> list[ImagePart]:
     """Sample, resize and encode the frames for the proposer; write them to ``folder``."""
-    from dexmpc.media.video import encode_jpeg, encode_png, sample_frames
+    from dexmpc.media.video import encode_jpeg, encode_png, sample_frames  # imageio, only when frames are sent
 
     folder.mkdir(parents=True, exist_ok=True)
     parts = []
@@ -715,8 +716,6 @@ class Adaptation:
         return None
 
     def write_summary(self, stop_reason: str | None) -> dict:
-        from dexmpc.vlm.report import write_report
-
         best = best_of(self.history)
         summary = {
             "format": FORMAT_VERSION,

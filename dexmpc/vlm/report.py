@@ -13,6 +13,7 @@ import math
 import os
 from pathlib import Path
 
+from dexmpc.vlm.providers import redact
 from dexmpc.vlm.schema import format_weights
 
 
@@ -186,8 +187,6 @@ def _html(summary: dict, records: list[dict], plot: Path | None) -> str:
 
 def write_report(out_dir: str | Path, summary: dict, records: list[dict]) -> tuple[Path, Path]:
     """Write report.md, report.html (and score.png); return the two report paths."""
-    from dexmpc.vlm.providers import redact
-
     out_dir = Path(out_dir)
     plot = plot_scores(out_dir, records)
     md, page = out_dir / "report.md", out_dir / "report.html"

@@ -16,18 +16,21 @@ model for repair.
 
 from __future__ import annotations
 
-import inspect
 import json
 import math
 import re
 from dataclasses import dataclass
 from functools import cache
+from itertools import product
 from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
 from dexmpc.cost.objective import DEFAULT_NORMS
 from dexmpc.cost.weights import TERM_NAMES, ConfigError, CostConfig, Weights, cost_config_from_dict
+from dexmpc.tasks.base import Task
+from dexmpc.tasks.registry import get_task_class
+from dexmpc.tuning.space import default_space_path, load_space
 
 MAX_TEXT = 2000  # characters per free-text field
 MAX_CRITERIA = 8
@@ -173,32 +176,13 @@ def generic_ranges() -> dict[str, TermRange]:
 
 
 def _option_choices(task_cls: type) -> dict[str, tuple]:
-    """The values of each task option that changes the task's defaults (``defaults_for``'s keywords).
-
-    A task class may declare them as ``option_choices``; rolling's axes are known here otherwise.
-    """
-    declared = getattr(task_cls, "option_choices", None)
-    if declared:
-        return {k: tuple(v) for k, v in dict(declared).items()}
-    params = inspect.signature(task_cls.defaults_for).parameters
-    named = [p for p in params.values() if p.kind is p.POSITIONAL_OR_KEYWORD or p.kind is p.KEYWORD_ONLY]
-    choices: dict[str, tuple] = {}
-    for param in named:
-        if param.name == "axis":
-            from dexmpc.tasks.rolling import AXES
-
-            choices["axis"] = tuple(AXES)
-        elif param.default is not param.empty:
-            choices[param.name] = (param.default,)
-    return choices
+    """The values of each task option that changes the task's defaults: the class's `option_choices`
+    (a class without the declaration: none, one variant)."""
+    return {k: tuple(v) for k, v in dict(getattr(task_cls, "option_choices", Task.option_choices)).items()}
 
 
 def default_variants(task: str) -> list[dict[str, Any]]:
     """One options dict per variant of the task's defaults (rolling: one per axis; others: ``[{}]``)."""
-    from itertools import product
-
-    from dexmpc.tasks.registry import get_task_class
-
     choices = _option_choices(get_task_class(task))
     return [dict(zip(choices, combo, strict=True)) for combo in product(*choices.values())]
 
@@ -206,9 +190,6 @@ def default_variants(task: str) -> list[dict[str, Any]]:
 def shipped_values(task: str) -> dict[str, list[float]]:
     """Every value the project ships for each weight of `task`: its defaults over all variants, and its
     search space's grid values and bounds (dexmpc/tuning/spaces/TASK.toml, if there is one)."""
-    from dexmpc.tasks.registry import get_task_class
-    from dexmpc.tuning.space import default_space_path, load_space
-
     cls = get_task_class(task)
     values: dict[str, list[float]] = {name: [] for name in TERM_NAMES}
     base = None
@@ -277,19 +258,14 @@ _INSTRUCTION_PATTERNS: tuple[tuple[str, re.Pattern[str]], ...] = tuple(
 
 
 def task_terms(task_name: str, task_cls: type | None = None) -> tuple[str, ...]:
-    """The weights a proposer may set for a task: all but the arm term, unless the task has an arm.
-
-    A task class may declare ``tunable_terms`` (a tuple of term names) to choose exactly.
-    """
-    declared = getattr(task_cls, "tunable_terms", None)
-    if declared:
-        unknown = set(declared) - set(TERM_NAMES)
-        if unknown:
-            raise ConfigError(f"task {task_name!r} declares unknown terms: {', '.join(sorted(unknown))}")
-        return tuple(t for t in TERM_NAMES if t in declared)
-    if "arm" in task_name:
-        return TERM_NAMES
-    return tuple(t for t in TERM_NAMES if t != "panda_actuator")
+    """The weights a proposer may set for a task: its class's `tunable_terms` (`task_cls`, else the
+    registered task's; a class without the declaration: all but the arm term), in TERM_NAMES order."""
+    cls = task_cls if task_cls is not None else get_task_class(task_name)
+    declared = getattr(cls, "tunable_terms", Task.tunable_terms)
+    unknown = set(declared) - set(TERM_NAMES)
+    if unknown:
+        raise ConfigError(f"task {task_name!r} declares unknown terms: {', '.join(sorted(unknown))}")
+    return tuple(t for t in TERM_NAMES if t in declared)
 
 
 def _number(bounds: TermRange) -> Any:
