@@ -26,7 +26,7 @@ from dexmpc.models.official import OFFICIAL_ACTUATORS
 from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.runtime.closed_loop import ClosedLoop
 from dexmpc.runtime.episode import planner_settings
-from dexmpc.runtime.outputs import write_json
+from dexmpc.runtime.outputs import atomic_target, save_figure_atomic, write_json
 from dexmpc.tasks.base import TaskError
 from dexmpc.tasks.rolling import RollingTask
 
@@ -198,6 +198,24 @@ def test_a_json_that_cannot_be_written_leaves_nothing(tmp_path):
     with pytest.raises(ConfigError, match="cannot write"):
         write_json(folder / "x.json", {"a": 1})
     assert list(tmp_path.iterdir()) == []
+
+
+def test_an_output_interrupted_half_way_keeps_the_previous_file_whole(tmp_path):
+    path = tmp_path / "ranked.csv"
+    path.write_text("previous\n")
+    with pytest.raises(KeyboardInterrupt), atomic_target(path) as tmp:
+        tmp.write_text("half a ta")
+        raise KeyboardInterrupt
+    assert path.read_text() == "previous\n" and list(tmp_path.iterdir()) == [path]
+
+
+def test_a_figure_saved_atomically_is_a_png_under_its_own_name(tmp_path):
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(1, 1))
+    fig.add_subplot().plot([0, 1])
+    path = save_figure_atomic(fig, tmp_path / "scores.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and list(tmp_path.iterdir()) == [path]
 
 
 def test_a_video_that_fails_at_the_end_leaves_no_file_and_says_why(tmp_path, scene):

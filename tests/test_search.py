@@ -192,6 +192,32 @@ def test_grid_finds_the_best_and_writes_outputs(tmp_path):
         run_search(settings(tmp_path, duration=1.0), fn=fake_eval)
 
 
+UNWRITABLE_FOLDER = Path("/sys/kernel")  # an existing folder that refuses new files, even to root
+
+
+@pytest.mark.skipif(not UNWRITABLE_FOLDER.is_dir(), reason="needs /sys/kernel (Linux)")
+def test_an_unwritable_out_folder_fails_before_the_search_starts(tmp_path):
+    db = tmp_path / "elsewhere.db"  # a writable storage: only the outputs' folder is bad
+    with pytest.raises(ConfigError, match="is not writable"):
+        run_search(settings(tmp_path, out=UNWRITABLE_FOLDER, storage=f"sqlite:///{db}"), fn=fake_eval)
+    assert not db.exists()  # no study was created, nothing evaluated
+
+
+@pytest.mark.skipif(not UNWRITABLE_FOLDER.is_dir(), reason="needs /sys/kernel (Linux)")
+def test_cli_unwritable_out_is_one_line_with_exit_2(tmp_path, capsys):
+    space = write_space(tmp_path / "s.toml", SMALL_GRID)
+    argv = ["search", "rolling", "--space", str(space), "--out", str(UNWRITABLE_FOLDER)]
+    assert main([*argv, "--storage", f"sqlite:///{tmp_path / 'elsewhere.db'}"]) == 2
+    assert "cannot write the search outputs in /sys/kernel" in one_error_line(capsys.readouterr().err)
+
+
+def test_search_outputs_leave_no_temporary_files(tmp_path):
+    run_search(settings(tmp_path), fn=fake_eval)
+    names = {p.name for p in (tmp_path / "out").iterdir()}
+    outputs = {"ranked.csv", "ranked.md", "best_weights.toml", "scores.png", "heatmap.png"}
+    assert names == {"search.db", "search.json", *outputs}
+
+
 def test_one_driver_per_study(tmp_path):
     import socket
 

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dexmpc.runtime.outputs import save_figure_atomic
+
 
 def _figure(width: float = 8.0, height: float = 4.5):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -26,10 +28,8 @@ def _figure(width: float = 8.0, height: float = 4.5):
 
 
 def _save(fig, path: str | Path) -> Path:
-    path = Path(path)
     fig.tight_layout()
-    fig.savefig(path)
-    return path
+    return save_figure_atomic(fig, path)  # never half a PNG
 
 
 def rotation_angle(times: Sequence[float] | np.ndarray, omega: Sequence[float] | np.ndarray) -> np.ndarray:

@@ -43,20 +43,39 @@ def to_jsonable(obj: Any) -> Any:
     return obj
 
 
-def write_text_atomic(path: str | Path, text: str) -> Path:
-    """Write `text` to `path` (``~`` expanded) through a temporary file in the same folder renamed
-    over it, so a reader never sees half a file; ConfigError (one line) if it cannot be written."""
+@contextmanager
+def atomic_target(path: str | Path) -> Iterator[Path]:
+    """A temporary name in `path`'s folder (``~`` expanded) to write to, renamed over `path` when the
+    block ends, so a reader never sees half a file; removed if the block fails or is interrupted.
+    OSError propagates."""
     path = Path(path).expanduser()
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        tmp.write_text(text)
+        yield tmp
         os.replace(tmp, path)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise ConfigError(f"cannot write {path}: {exc.strerror or exc}") from None
-    except BaseException:  # Ctrl-C half-way: no temporary file left behind
+    except BaseException:  # an error or Ctrl-C half-way: no temporary file left behind
         tmp.unlink(missing_ok=True)
         raise
+
+
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write `text` to `path` (``~`` expanded) atomically (`atomic_target`); ConfigError (one line)
+    if it cannot be written."""
+    path = Path(path).expanduser()
+    try:
+        with atomic_target(path) as tmp:
+            tmp.write_text(text)
+    except OSError as exc:
+        raise ConfigError(f"cannot write {path}: {exc.strerror or exc}") from None
+    return path
+
+
+def save_figure_atomic(fig: Any, path: str | Path) -> Path:
+    """A matplotlib figure saved to `path` atomically, in the format its suffix names (.png);
+    OSError propagates."""
+    path = Path(path).expanduser()
+    with atomic_target(path) as tmp:
+        fig.savefig(tmp, format=path.suffix.lstrip(".") or None)
     return path
 
 
@@ -79,14 +98,28 @@ def check_output_path(path: str | Path | None, what: str, suffixes: tuple[str, .
     parent = target.resolve().parent
     if not parent.is_dir():
         raise ConfigError(f"cannot write {what} {path}: folder {parent} does not exist")
+    _probe_folder(parent, f"cannot write {what} {path}")
+    if target.exists() and not os.access(target, os.W_OK):
+        raise ConfigError(f"cannot write {what} {path}: the file is not writable")
+
+
+def check_output_folder(folder: str | Path, what: str) -> None:
+    """Fail before a long run when files cannot be created in the existing `folder` (``~`` expanded):
+    not a folder, or a temporary file cannot be made there. ConfigError with a one-line message."""
+    target = Path(folder).expanduser()
+    if not target.is_dir():
+        raise ConfigError(f"cannot write {what} in {folder}: it is not a folder")
+    _probe_folder(target.resolve(), f"cannot write {what} in {folder}")
+
+
+def _probe_folder(folder: Path, message: str) -> None:
+    """ConfigError(`message`: ...) unless a temporary file can be created (and removed) in `folder`."""
     try:
-        fd, probe = tempfile.mkstemp(dir=parent, prefix=".dexmpc-write-check-")
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".dexmpc-write-check-")
         os.close(fd)
         os.unlink(probe)
     except OSError as exc:
-        raise ConfigError(f"cannot write {what} {path}: folder {parent} is not writable ({exc.strerror})") from None
-    if target.exists() and not os.access(target, os.W_OK):
-        raise ConfigError(f"cannot write {what} {path}: the file is not writable")
+        raise ConfigError(f"{message}: folder {folder} is not writable ({exc.strerror})") from None
 
 
 @contextmanager

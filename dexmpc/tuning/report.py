@@ -5,11 +5,15 @@
 - ``ranked.md``: the same as a Markdown table, with the search's settings and score formula.
 - ``best_weights.toml``: the best evaluation's full weights, ready for ``dexmpc run TASK --weights``.
 - ``scores.png``: score per evaluation and the best so far; ``heatmap.png`` for a 2-D grid.
+
+Each is written atomically (a temporary name renamed over it), so an interrupted write leaves the
+previous version, never half a file.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import math
 from pathlib import Path
 from typing import Any
@@ -17,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from dexmpc.cost.weights import TERM_NAMES, ConfigError
+from dexmpc.runtime.outputs import save_figure_atomic, write_text_atomic
 from dexmpc.tuning.score import ScoreFormula
 from dexmpc.tuning.space import SearchSpace
 from dexmpc.tuning.trials import finished_trials
@@ -59,11 +64,12 @@ def _cell(value: object) -> str:
 
 
 def write_csv(path: Path, rows: list[dict], columns: list[str]) -> None:
-    with path.open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=columns)
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: _cell(row.get(k)) for k in columns})
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=columns)
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: _cell(row.get(k)) for k in columns})
+    write_text_atomic(path, text.getvalue())
 
 
 def write_markdown(path: Path, rows: list[dict], columns: list[str], header: list[str]) -> None:
@@ -72,7 +78,7 @@ def write_markdown(path: Path, rows: list[dict], columns: list[str], header: lis
     for row in rows:
         cells = [_cell(row.get(c)).replace("|", "/") for c in md_columns]
         lines.append("| " + " | ".join(cells) + " |")
-    path.write_text("\n".join(lines) + "\n")
+    write_text_atomic(path, "\n".join(lines) + "\n")
 
 
 def _toml_value(value: object) -> str:
@@ -96,7 +102,7 @@ def write_best_weights(path: Path, trial: Any, settings: Any, formula: ScoreForm
     for name in TERM_NAMES:
         if name in weights:
             lines.append(f"{name} = {_toml_value(weights[name])}")
-    path.write_text("\n".join(lines) + "\n")
+    write_text_atomic(path, "\n".join(lines) + "\n")
 
 
 def _figure(width: float = 6.4, height: float = 4.8):
@@ -128,7 +134,7 @@ def plot_scores(path: Path, study: Any, title: str) -> None:
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure_atomic(fig, path)
 
 
 def plot_heatmap(path: Path, study: Any, space: SearchSpace, title: str) -> None:
@@ -159,7 +165,7 @@ def plot_heatmap(path: Path, study: Any, space: SearchSpace, title: str) -> None
         ax.legend(loc="upper right")
     ax.set_title(title)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure_atomic(fig, path)
 
 
 def write_reports(study: Any, space: SearchSpace, settings: Any, out: Path, formula: ScoreFormula) -> dict[str, Path]:

@@ -31,7 +31,7 @@ from typing import Any
 
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.scene import SceneOptions, build_scene
-from dexmpc.runtime.outputs import to_jsonable, write_json
+from dexmpc.runtime.outputs import check_output_folder, to_jsonable, write_json
 from dexmpc.tasks.registry import get_task_class, make_task
 from dexmpc.text import one_line
 from dexmpc.tuning import report
@@ -320,6 +320,7 @@ def run_search(
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(f"cannot create output folder {out}: {exc.strerror or exc}") from None
+    check_output_folder(out, "the search outputs")  # now, not when the reports are written at the end
     storage_url = settings.storage or default_storage(out)
     study_name = settings.study or f"{settings.task}-{settings.strategy}"
     storage = _make_storage(optuna, storage_url)

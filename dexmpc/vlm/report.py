@@ -13,6 +13,7 @@ import math
 import os
 from pathlib import Path
 
+from dexmpc.runtime.outputs import save_figure_atomic
 from dexmpc.vlm.providers import redact
 from dexmpc.vlm.schema import format_weights
 
@@ -48,12 +49,10 @@ def plot_scores(out_dir: Path, iterations: list[dict]) -> Path | None:
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    path = out_dir / "score.png"
-    tmp = out_dir / "score.tmp.png"
-    fig.savefig(tmp)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    try:
+        return save_figure_atomic(fig, out_dir / "score.png")
+    finally:
+        plt.close(fig)
 
 
 def _header(summary: dict) -> list[tuple[str, str]]:
