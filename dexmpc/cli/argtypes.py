@@ -91,6 +91,11 @@ def interval(
     return parse
 
 
+def fraction(*, what: str = "fraction") -> Callable[[str], float]:
+    """A float in [0, 1)."""
+    return interval(ge=0.0, lt=1.0, what=what)
+
+
 def from_field(field: FieldInfo, *, what: str = "number") -> Callable[[str], float] | Callable[[str], int]:
     """The argparse type of a pydantic float field, or of an int field with a lower limit: the field's
     limits, so the flag and the model agree."""

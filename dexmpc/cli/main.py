@@ -36,6 +36,7 @@ from rich.table import Table
 from dexmpc.cli import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_TERMINATED, EXIT_USAGE, PROG, adapt_cmd, eval_cmd, search_cmd
 from dexmpc.cli.argtypes import (
     duration_seconds,
+    fraction,
     from_field,
     integer,
     non_negative_seconds,
