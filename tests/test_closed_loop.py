@@ -87,7 +87,7 @@ def test_reset_respects_the_tendon_constraints(scene):
     try:
         loop.reset()
         # every rolling pair q_a - q_b and every 0.71 q_pip - q_dip within its +-0.001 range
-        assert np.max(np.abs(loop.plant.ten_length)) <= 0.001 + 1e-9
+        assert np.max(np.abs(loop.plant.data.ten_length)) <= 0.001 + 1e-9
     finally:
         loop.close()
 
@@ -97,10 +97,10 @@ def test_reset_puts_the_hand_in_the_hold_pose(scene):
     loop = ClosedLoop(task, task.planner_defaults, seed=0, nthread=1)
     try:
         loop.reset()
-        np.testing.assert_allclose(scene.sensor(loop.plant.sensordata, "hand_qpos"), HOLD_POSE)
-        np.testing.assert_allclose(loop.plant.ctrl, HOLD_POSE)
+        np.testing.assert_allclose(scene.sensor(loop.plant.data.sensordata, "hand_qpos"), HOLD_POSE)
+        np.testing.assert_allclose(loop.plant.data.ctrl, HOLD_POSE)
         # the ball starts at the target within the +-3 mm random offset
-        assert np.linalg.norm(scene.sensor(loop.plant.sensordata, "ball_pos")) < 0.005
+        assert np.linalg.norm(scene.sensor(loop.plant.data.sensordata, "ball_pos")) < 0.005
     finally:
         loop.close()
 
@@ -117,7 +117,7 @@ def test_a_drop_is_detected_and_the_ball_reinitialised(scene):
     loop = ClosedLoop(task, task.planner_defaults, seed=0, nthread=1)
     try:
         loop.reset()
-        plant = loop.plant
+        plant = loop.plant.data
         assert loop._handle_drop() is False  # resting in the palm: nothing to do
         assert loop.log.drop_times == []
         for _ in range(5):

@@ -83,9 +83,9 @@ def test_one_divergence_is_counted_and_the_episode_goes_on(scene, tmp_path, monk
     task = RollingTask(scene)
     loop = ClosedLoop(task, task.planner_defaults.model_copy(update={"num_samples": 4, "horizon": 5}), nthread=1)
 
-    def poison(data, t):
+    def poison(plant, t):
         if abs(t - 0.2) < 0.02:
-            data.qvel[0] = np.nan
+            plant.data.qvel[0] = np.nan
 
     try:
         episode = loop.run_lockstep(0.5, on_step=poison)

@@ -22,7 +22,7 @@ import numpy as np
 from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.planners import spline
 from dexmpc.planners.predictive_sampling import PlannerConfig, PredictiveSampling
-from dexmpc.planners.rollout_backend import RolloutBackend, get_state
+from dexmpc.planners.rollout_backend import RolloutBackend
 from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop
 from dexmpc.runtime.episode import run_task
 from dexmpc.runtime.spec import RunSpec
@@ -88,10 +88,11 @@ class PlannerBench:
                 warm.run_lockstep(warmup_s)
             else:
                 warm.reset()
-                self.task.update_targets(warm.plant.sensordata, warm.plant.time)
-            self.state = get_state(warm.plant_model, warm.plant)
-            self.now = float(warm.plant.time)
-            self.ctrl = warm.plant.ctrl.copy()
+                self.task.update_targets(warm.plant.observe().sensordata, warm.plant.time)
+            observed = warm.plant.observe()
+            self.state = observed.state
+            self.now = observed.time
+            self.ctrl = warm.plant.data.ctrl.copy()
         finally:
             warm.close()
         self.backend = RolloutBackend(self.scene.model, nthread)

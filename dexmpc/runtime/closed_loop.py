@@ -16,24 +16,16 @@ import mujoco
 import numpy as np
 
 from dexmpc.planners.predictive_sampling import PlannerConfig, PredictiveSampling
-from dexmpc.planners.rollout_backend import RolloutBackend, get_state
+from dexmpc.planners.rollout_backend import RolloutBackend
+from dexmpc.plants.base import Observation, Plant
+from dexmpc.plants.sim import MAX_PLANT_DIVERGENCES, PlantDiverged, SimPlant
 from dexmpc.tasks.base import EpisodeLog, Task
 
+__all__ = ["CONTROL_HZ", "MAX_PLANT_DIVERGENCES", "ClosedLoop", "EpisodeResult", "PlantDiverged", "StepCallback"]
+
 CONTROL_HZ = 30.0
-# an episode whose plant diverges more often than this ends with PlantDiverged
-MAX_PLANT_DIVERGENCES = 3
-# MuJoCo's warnings that it raises (and auto-resets the simulation on) when the plant blows up
-DIVERGENCE_WARNINGS = (
-    mujoco.mjtWarning.mjWARN_BADQACC,
-    mujoco.mjtWarning.mjWARN_BADQVEL,
-    mujoco.mjtWarning.mjWARN_BADQPOS,
-)
 
-StepCallback = Callable[[mujoco.MjData, float], None]
-
-
-class PlantDiverged(RuntimeError):
-    """The plant's simulation went unstable again and again; the message is one line."""
+StepCallback = Callable[[Plant, float], None]  # called with the plant after each control period
 
 
 @dataclass
@@ -63,84 +55,49 @@ class ClosedLoop:
             planner_config, self.backend, self.scene.ctrl_low, self.scene.ctrl_high, seed=seed
         )
         self.rng = np.random.default_rng(seed + 1)
-        self.plant = mujoco.MjData(self.plant_model)
+        # the plant: the scene simulated on plant_model (default: the planner's own model)
+        self.plant = SimPlant(self.scene, task.initial_ctrl(), self.plant_model, scenario=task)
         self.log = EpisodeLog()
-        self.plant_divergences = 0
         self._planner_lock = threading.Lock()  # real-time mode: the planner thread shares the planner
 
     def close(self) -> None:
+        self.plant.close()
         self.backend.close()
 
+    @property
+    def plant_divergences(self) -> int:
+        return self.plant.divergences
+
     def reset(self) -> None:
-        ctrl = self._pose_plant()
-        self.task.on_reset(self.plant, self.rng)
-        mujoco.mj_forward(self.plant_model, self.plant)
-        self.planner.reset(ctrl, self.plant.time)
+        self.plant.reset(self.rng)
+        self.planner.reset(self.task.initial_ctrl(), self.plant.time)
         self.log = EpisodeLog()
-        self.plant_divergences = 0
 
-    def _pose_plant(self, time: float = 0.0) -> np.ndarray:
-        """The plant at rest at `time`, the ball in the palm and the hand in its initial pose
-        (returned as controls)."""
-        self.scene.reset(self.plant, self.rng)
-        ctrl = self.task.initial_ctrl()
-        self.scene.set_hand_pose(self.plant, ctrl)  # start with the hand already in its pose
-        self.plant.time = time
-        mujoco.mj_forward(self.plant_model, self.plant)
-        return ctrl
-
-    def _diverged(self, time_before: float) -> bool:
-        """MuJoCo flagged bad accelerations/velocities/positions (it then resets the simulation,
-        time included), time went back, or the state is no longer finite."""
-        warning = self.plant.warning
-        if self.plant.time <= time_before or any(warning[w].number for w in DIVERGENCE_WARNINGS):
-            return True
-        return not (np.isfinite(self.plant.qpos).all() and np.isfinite(self.plant.qvel).all())
-
-    def _recover(self, t_next: float) -> None:
-        """Count a divergence and restart the plant at rest at `t_next` (the planner too);
-        PlantDiverged once it has happened more than MAX_PLANT_DIVERGENCES times."""
-        self.plant_divergences += 1
-        if self.plant_divergences > MAX_PLANT_DIVERGENCES:
-            raise PlantDiverged(
-                f"the plant's simulation went unstable {self.plant_divergences} times by t = {t_next:.2f} s "
-                "(MuJoCo: NaN or huge accelerations); the model is not stable at its timestep, "
-                "check its gains, masses and timestep"
-            )
-        for w in DIVERGENCE_WARNINGS:
-            self.plant.warning[w].number = 0
-        ctrl = self._pose_plant(t_next)
-        with self._planner_lock:
-            self.planner.reset(ctrl, self.plant.time)
-
-    def _step_plant(self, t_next: float) -> None:
-        """Step the plant up to simulated time `t_next`: always gets there, even when the
-        simulation diverges on the way (see `_recover`)."""
-        while self.plant.time < t_next - 1e-9:
-            time_before = self.plant.time
-            mujoco.mj_step(self.plant_model, self.plant)
-            if self._diverged(time_before):
-                self._recover(t_next)
-                return
+    def _advance(self, t_next: float) -> None:
+        """The plant up to `t_next`; a plant restarted on the way restarts the plan too."""
+        if self.plant.advance_to(t_next):
+            with self._planner_lock:
+                self.planner.reset(self.task.initial_ctrl(), self.plant.time)
 
     def _handle_drop(self) -> bool:
-        if self.task.handles_drops and self.task.is_dropped(self.plant.sensordata):
-            self.log.drop_times.append(float(self.plant.time))
-            self.scene.place_ball(self.plant, self.rng)
-            mujoco.mj_forward(self.plant_model, self.plant)
+        if not self.task.handles_drops:
+            return False
+        obs = self.plant.observe()
+        if self.task.is_dropped(obs.sensordata):
+            self.log.drop_times.append(obs.time)
+            self.plant.replace_ball()
             return True
         return False
 
     def _after_step(self) -> str:
-        verdict = self.task.after_control_step(self.plant, self.rng)
+        verdict = self.plant.scenario_step()
         if verdict == "reset":
-            mujoco.mj_forward(self.plant_model, self.plant)
             self.planner.reset(self.task.initial_ctrl(), self.plant.time)
         return verdict
 
-    def _record(self, breakdown: dict[str, float] | None) -> None:
-        self.log.times.append(float(self.plant.time))
-        self.log.sensordata.append(self.plant.sensordata.copy())
+    def _record(self, obs: Observation, breakdown: dict[str, float] | None) -> None:
+        self.log.times.append(obs.time)
+        self.log.sensordata.append(obs.sensordata)
         self.log.term_costs.append(breakdown or {})
 
     def episode_metrics(self, duration: float) -> dict[str, float]:
@@ -155,13 +112,12 @@ class ClosedLoop:
         """Planner iterations lock-step has run so far: `iterations` per logged control step."""
         return len(self.log.times) * self.planner.config.iterations
 
-    def _plan(self) -> dict[str, float]:
+    def _plan(self, obs: Observation) -> dict[str, float]:
         """The lock-step planning of one control period: `iterations` planner iterations from the
-        plant's current state (each refines the nominal the previous one left)."""
-        self.task.update_targets(self.plant.sensordata, self.plant.time)
-        state = get_state(self.plant_model, self.plant)
+        plant's observed state (each refines the nominal the previous one left)."""
+        self.task.update_targets(obs.sensordata, obs.time)
         for _ in range(self.planner.config.iterations):
-            result = self.planner.iterate(state, self.plant.time, self.task.objective)
+            result = self.planner.iterate(obs.state, obs.time, self.task.objective)
         terms = self.task.objective.term_costs(result.best_sensordata)
         return {name: float(v.sum()) for name, v in terms.items()}
 
@@ -174,17 +130,18 @@ class ClosedLoop:
         plan_times = []
         for k in range(steps):
             self._handle_drop()
+            obs = self.plant.observe()
             t0 = wallclock.perf_counter()
-            breakdown = self._plan()
+            breakdown = self._plan(obs)
             plan_times.append(wallclock.perf_counter() - t0)
-            self._record(breakdown)
-            self.plant.ctrl[:] = self.planner.action(self.plant.time)
+            self._record(obs, breakdown)
+            self.plant.apply(self.planner.action(obs.time))
             t_next = (k + 1) * period
-            self._step_plant(t_next)
+            self._advance(t_next)
             if on_step is not None:
                 on_step(self.plant, self.plant.time)
             if self._after_step() == "stop":
-                duration = float(self.plant.time)  # the task ended the episode early
+                duration = self.plant.time  # the task ended the episode early
                 break
         wall = wallclock.perf_counter() - start
         metrics = self.episode_metrics(duration)
@@ -195,11 +152,7 @@ class ClosedLoop:
         self.reset()
         lock = self._planner_lock
         stop = threading.Event()
-        shared = {
-            "state": get_state(self.plant_model, self.plant),
-            "time": 0.0,
-            "sensors": self.plant.sensordata.copy(),
-        }
+        shared = {"obs": self.plant.observe()}
         iterations = [0]
         plan_times: list[float] = []
         breakdowns: list[dict[str, float]] = [{}]
@@ -207,10 +160,10 @@ class ClosedLoop:
         def planner_loop() -> None:
             while not stop.is_set():
                 with lock:
-                    state, now, sensors = shared["state"].copy(), shared["time"], shared["sensors"].copy()
+                    obs = shared["obs"]  # immutable: the plant's next observation replaces it
                 t0 = wallclock.perf_counter()
-                self.task.update_targets(sensors, now)
-                result = self.planner.iterate(state, now, self.task.objective)
+                self.task.update_targets(obs.sensordata.copy(), obs.time)
+                result = self.planner.iterate(obs.state.copy(), obs.time, self.task.objective)
                 terms = self.task.objective.term_costs(result.best_sensordata)
                 plan_times.append(wallclock.perf_counter() - t0)
                 breakdowns[0] = {name: float(v.sum()) for name, v in terms.items()}
@@ -225,18 +178,17 @@ class ClosedLoop:
             while self.plant.time < duration:
                 t_next = (k + 1) * period
                 self._handle_drop()
+                obs = self.plant.observe()
                 with lock:
-                    self.plant.ctrl[:] = self.planner.action(self.plant.time)
-                self._record(breakdowns[0])
-                self._step_plant(t_next)
+                    self.plant.apply(self.planner.action(obs.time))
+                self._record(obs, breakdowns[0])
+                self._advance(t_next)
                 with lock:
-                    shared["state"] = get_state(self.plant_model, self.plant)
-                    shared["time"] = self.plant.time
-                    shared["sensors"] = self.plant.sensordata.copy()
+                    shared["obs"] = self.plant.observe()
                 if on_step is not None:
                     on_step(self.plant, self.plant.time)
                 if self._after_step() == "stop":
-                    duration = float(self.plant.time)
+                    duration = self.plant.time
                     break
                 k += 1
                 # wait for the wall clock to catch up with the plant

@@ -28,6 +28,7 @@ import dexmpc
 from dexmpc.cost.weights import ConfigError, load_cost_config, validation_message
 from dexmpc.models.scene import Scene, SceneOptions, build_scene
 from dexmpc.planners.predictive_sampling import PlannerConfig
+from dexmpc.plants.sim import SimPlant
 from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop
 from dexmpc.runtime.outputs import interrupts_held, to_jsonable
 from dexmpc.runtime.spec import DEFAULT_DURATION_S, RunSpec
@@ -228,13 +229,13 @@ def run_task(spec: RunSpec, *, on_progress: ProgressCallback | None = None) -> t
     """
     run = prepare(spec)
     loop = ClosedLoop(run.task, run.planner, seed=spec.seed, nthread=spec.nthread)
-    media = _Media(spec, run.scene.model, loop.plant)
+    media = _Media(spec, run.scene.model, loop.plant.data)
     duration = run.duration
 
-    def on_step(data: mujoco.MjData, _t: float) -> None:
-        media.step(data)
+    def on_step(plant: SimPlant, now: float) -> None:
+        media.step(plant.data)
         if on_progress is not None:
-            on_progress(min(float(data.time), duration), duration)
+            on_progress(min(now, duration), duration)
 
     start = wallclock.perf_counter()
     episode = None
@@ -250,7 +251,7 @@ def run_task(spec: RunSpec, *, on_progress: ProgressCallback | None = None) -> t
             loop.close()
 
     if episode is None:
-        elapsed = float(loop.plant.time)
+        elapsed = loop.plant.time
         metrics = loop.episode_metrics(elapsed) if loop.log.times else {}
         # a real-time run's count died with the loop
         timing = _timing(elapsed, wall, [], None if spec.realtime else loop.lockstep_iterations)
@@ -259,7 +260,7 @@ def run_task(spec: RunSpec, *, on_progress: ProgressCallback | None = None) -> t
         raise EpisodeInterrupted(to_jsonable(result), loop.log)
     simulated = float(duration)
     if len(episode.log.times) < round(duration * CONTROL_HZ):  # the task ended the episode early
-        simulated = float(loop.plant.time)
+        simulated = loop.plant.time
     timing = _timing(simulated, episode.wall_time_s, episode.plan_times_s, episode.planner_iterations)
     timing["render_s"] = media.render_s
     result = _result(spec.task, episode.metrics, run.config, timing, media, simulated, interrupted=False)

@@ -1,0 +1,67 @@
+"""The plant interface the closed loop talks to: reset, apply a command, advance in time, observe."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What the plant reports at `time` (s, simulated or wall-clock).
+
+    A simulated plant of the planner's own model reports its true state (`state`, as
+    rollout_backend.get_state packs it: time, qpos, qvel, act) and its sensors; later plants
+    report what they can measure (e.g. marker points, dexmpc/sensing/markers.py) and leave the
+    rest None."""
+
+    time: float
+    state: np.ndarray | None = None
+    sensordata: np.ndarray | None = None
+    markers: np.ndarray | None = None
+
+
+class Plant(ABC):
+    """What the controller acts on. The closed loop only resets, commands, advances and observes it;
+    scenario hooks (re-placing a dropped ball, a task's throws) are for plants that can run them."""
+
+    @abstractmethod
+    def reset(self, rng: np.random.Generator) -> None:
+        """Start an episode: the hand in its initial pose, the ball in place; `rng` draws the
+        scenario's randomness for the whole episode."""
+
+    @abstractmethod
+    def apply(self, ctrl: np.ndarray) -> None:
+        """Command the actuators (held until the next apply)."""
+
+    @abstractmethod
+    def advance_to(self, t: float) -> bool:
+        """Let the plant run until time `t`. True when it had to be restarted on the way (the
+        controller then restarts its plan from the initial commands)."""
+
+    @abstractmethod
+    def observe(self) -> Observation:
+        """The plant now, time-stamped."""
+
+    @property
+    @abstractmethod
+    def time(self) -> float:
+        """The plant's clock (s)."""
+
+    @property
+    def divergences(self) -> int:
+        """How often the plant had to be restarted this episode."""
+        return 0
+
+    def replace_ball(self) -> None:  # noqa: B027 (optional hook)
+        """Put a dropped ball back in the palm; a plant that cannot leaves it where it is."""
+
+    def scenario_step(self) -> str:
+        """Run the scenario's hook after a control period (e.g. the next throw). Returns
+        "continue", "reset" (the plant was re-posed: restart the plan) or "stop"."""
+        return "continue"
+
+    def close(self) -> None:  # noqa: B027 (optional hook)
+        """Release what the plant holds."""
