@@ -101,3 +101,15 @@ def test_replace_ball_puts_it_back_in_the_palm_at_rest(scene, plant):
     plant.replace_ball()
     assert np.linalg.norm(scene.sensor(plant.observe().sensordata, "ball_pos")) < 0.005
     np.testing.assert_array_equal(plant.data.qvel[scene.ball_qvel], 0.0)
+
+
+def test_the_real_time_loop_runs_the_plant_through_every_control_period(scene):
+    task = RollingTask(scene)
+    tiny = task.planner_defaults.model_copy(update={"num_samples": 4, "horizon": 5})
+    loop = closed_loop.ClosedLoop(task, tiny, nthread=1)
+    try:
+        episode = loop.run_realtime(0.5)
+    finally:
+        loop.close()
+    assert len(episode.log.times) == 15
+    assert loop.plant.time == pytest.approx(0.5)
