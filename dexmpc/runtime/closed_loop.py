@@ -1,4 +1,7 @@
-"""The closed loop: plant state -> rollouts -> costs -> best plan -> action, at 30 Hz.
+"""The closed loop: plant observation -> rollouts -> costs -> best plan -> action, at 30 Hz.
+
+It talks to a plant (dexmpc/plants: SimPlant by default) and the planner only; stepping and
+writing the plant's state is the plant's business.
 
 Lock-step mode runs one planner iteration per control period of simulated time (deterministic for
 a seed). Real-time mode runs the planner continuously in a thread on the wall clock while the plant
