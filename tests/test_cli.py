@@ -124,11 +124,11 @@ def test_ctrl_c_writes_partial_json(tmp_path, monkeypatch, capsys):
     plan = ClosedLoop._plan
     calls = [0]
 
-    def interrupting_plan(self):
+    def interrupting_plan(self, obs):
         calls[0] += 1
         if calls[0] > 6:
             raise KeyboardInterrupt
-        return plan(self)
+        return plan(self, obs)
 
     monkeypatch.setattr(ClosedLoop, "_plan", interrupting_plan)
     out = tmp_path / "partial.json"
