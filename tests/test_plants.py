@@ -78,7 +78,8 @@ def test_an_observation_is_a_snapshot(plant):
     np.testing.assert_array_equal(obs.sensordata, before[1])
 
 
-def test_a_diverged_plant_restarts_at_rest_at_the_target_time(plant):
+def test_a_diverged_plant_restarts_at_rest_at_the_target_time(plant, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo logs its warning to ./MUJOCO_LOG.TXT
     plant.data.qvel[0] = np.nan
     assert plant.advance_to(CONTROL_PERIOD) is True
     assert plant.divergences == 1
