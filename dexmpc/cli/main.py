@@ -287,6 +287,14 @@ def _fmt(value: object) -> str:
     return str(value)
 
 
+def _metric_table() -> Table:
+    """An empty two-column (metric, value) table, as run and bench tracker print them."""
+    table = Table(show_header=True, header_style="bold")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    return table
+
+
 def _print_run(result: dict, console: Console) -> None:
     cfg = result["config"]
     options = "  ".join(f"{k}={v}" for k, v in cfg["task_options"].items())
@@ -295,9 +303,7 @@ def _print_run(result: dict, console: Console) -> None:
         f"seed={cfg['seed']}  duration={cfg['duration_s']:g} s",
         highlight=False,
     )
-    table = Table(show_header=True, header_style="bold")
-    table.add_column("metric")
-    table.add_column("value", justify="right")
+    table = _metric_table()
     for name, value in result["metrics"].items():
         table.add_row(name, _fmt(value))
     table.add_section()
@@ -459,9 +465,7 @@ def _print_bench_tracker(result: dict, console: Console) -> None:
         f"noise {noise.noise_std_m * 1e3:g} mm, speeds up to {settings['max_speed_mps']:g} m/s",
         highlight=False,
     )
-    table = Table(show_header=True, header_style="bold")
-    table.add_column("metric")
-    table.add_column("value", justify="right")
+    table = _metric_table()
     for name in (
         "error_mm_mean",
         "error_mm_std",
