@@ -118,7 +118,7 @@ def test_a_drop_is_detected_and_the_ball_reinitialised(scene):
     try:
         loop.reset()
         plant = loop.plant.data
-        assert loop._handle_drop() is False  # resting in the palm: nothing to do
+        loop._observe()  # resting in the palm: nothing to do
         assert loop.log.drop_times == []
         for _ in range(5):
             mujoco.mj_step(scene.model, plant)
@@ -127,12 +127,13 @@ def test_a_drop_is_detected_and_the_ball_reinitialised(scene):
         plant.qvel[scene.ball_qvel] = [0.0, 0.0, -1.0, 0.0, 0.0, 0.0]
         mujoco.mj_forward(scene.model, plant)
         assert task.is_dropped(plant.sensordata)
-        assert loop._handle_drop() is True
+        loop._observe()
         assert loop.log.drop_times == [pytest.approx(0.05)]  # 5 steps of 0.01 s
         # back on the target (within the +-3 mm offset), at rest
         assert np.linalg.norm(scene.sensor(plant.sensordata, "ball_pos")) < 0.005
         np.testing.assert_array_equal(plant.qvel[scene.ball_qvel], 0.0)
-        assert loop._handle_drop() is False
+        loop._observe()
+        assert len(loop.log.drop_times) == 1
         assert len(loop.log.drop_times) == 1
     finally:
         loop.close()

@@ -295,7 +295,7 @@ def test_catching_runs_until_its_throws_are_done(monkeypatch):
 def test_a_task_that_stops_early_reports_the_time_it_ran(monkeypatch):
     calls = [0]
 
-    def stop_after_three(self, data, rng):
+    def stop_after_three(self, scene, data, rng):
         calls[0] += 1
         return "stop" if calls[0] >= 3 else "continue"
 

@@ -21,6 +21,7 @@ from rich.table import Table
 
 from dexmpc.cli import EXIT_FAILED, EXIT_INTERRUPTED, PROG
 from dexmpc.cli.argtypes import duration_seconds, integer, seed
+from dexmpc.cli.plant_args import add_plant_arguments, plant_options
 from dexmpc.runtime.evaluate import (
     DEFAULT_EVAL_DURATION_S,
     EVAL_TASKS,
@@ -87,6 +88,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         help="weights TOML merged over TASK's defaults (rolling: all axes); repeat for several tasks",
     )
     parser.add_argument("--throws", metavar="N", type=integer(1), default=100, help="catching throws (default: 100)")
+    add_plant_arguments(parser)
     parser.set_defaults(func=run)
     return parser
 
@@ -107,7 +109,10 @@ def run(args: argparse.Namespace, episode_fn=None) -> int:
     """The command; episode_fn: a stand-in for `run_episode` (see `run_episodes`)."""
     tasks = parse_tasks(args.tasks)
     weights = parse_weights(args.weights)
-    specs = plan_seeded_episodes(tasks, args.seeds, duration=args.duration, weights=weights, throws=args.throws)
+    plant = plant_options(args)
+    specs = plan_seeded_episodes(
+        tasks, args.seeds, duration=args.duration, weights=weights, throws=args.throws, plant_options=plant
+    )
     out = prepare_out(args.out)
     workers = min(args.workers or os.cpu_count() or 1, len(specs))
     machine = machine_info()
@@ -118,6 +123,11 @@ def run(args: argparse.Namespace, episode_fn=None) -> int:
         "seed": args.seeds[0],
         **({"seeds": args.seeds} if len(args.seeds) > 1 else {}),
         "throws": args.throws,
+        "plant": {
+            **plant["plant"].describe(),
+            "feedback": plant["feedback"],
+            "joint_feedback": plant["joint_feedback"],
+        },
         "workers": workers,
         "weights": weights,
         "out": str(out),

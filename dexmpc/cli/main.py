@@ -44,6 +44,7 @@ from dexmpc.cli.argtypes import (
     point3,
     seed,
 )
+from dexmpc.cli.plant_args import add_plant_arguments, plant_options
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.official import ModelLoadError
 from dexmpc.planners.predictive_sampling import PlannerConfig
@@ -154,7 +155,17 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--json", metavar="PATH", help="write the result (metrics, config, timing) as JSON")
     run.add_argument("--video", metavar="PATH", help="record an MP4 of the side camera (30 fps)")
     run.add_argument("--viewer", action="store_true", help="show the run in the MuJoCo viewer (needs a display)")
-    run.add_argument("--realtime", action="store_true", help="planner on the wall clock instead of lock-step")
+    run.add_argument(
+        "--realtime",
+        action="store_true",
+        help="planner on the wall clock instead of lock-step (the default with a twin --plant)",
+    )
+    run.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="the planner's iterations per control period of simulated time, reproducible "
+        "(the default, except with a twin --plant)",
+    )
     run.add_argument(
         "--model",
         choices=("ours", "official"),
@@ -163,6 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--model-path", metavar="PATH", help="the official P0 MJCF (faive_hand.xml)")
     run.add_argument("--weights", metavar="FILE", help="weights TOML merged over the task's defaults")
     run.add_argument("--nthread", type=integer(1), help="rollout threads (default: CPU count)")
+    add_plant_arguments(run)
     plan = run.add_argument_group("planner (default: the task's, Table I unless tuned; see the README)")
     for flag, name in PLANNER_FLAGS.items():
         if flag == "shared_actuators":  # actuator names, not the field's indices: its own flag, below
@@ -388,6 +400,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     model = args.model or ("official" if args.model_path else "ours")
     options = _run_task_options(args)
     check_output_path(args.json, "JSON")
+    if args.realtime and args.lockstep:
+        raise ConfigError("--realtime and --lockstep exclude each other")
+    plant = plant_options(args)
+    realtime = args.realtime or (plant["plant"].is_twin and not args.lockstep)  # a twin runs as the robot does
     spec = RunSpec(
         args.task,
         axis=args.axis,
@@ -398,9 +414,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
         weights_path=args.weights,
         task_options=options,
         planner=_planner_overrides(args),
-        realtime=args.realtime,
+        realtime=realtime,
         nthread=args.nthread,
         viewer=args.viewer,
+        **plant,
         video_path=args.video,
     )
     stderr = Console(stderr=True)

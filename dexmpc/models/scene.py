@@ -89,17 +89,34 @@ class Scene:
         mujoco.mj_forward(self.model, data)
 
     def set_hand_pose(self, data: mujoco.MjData, pose: np.ndarray) -> None:
-        """Put the hand at an actuator-space pose with every tendon constraint satisfied.
+        """Put the hand at an actuator-space pose with every tendon constraint satisfied (and
+        command that pose)."""
+        self.set_hand_joints(data.qpos, self.model.jnt_qposadr, pose)
+        data.ctrl[:] = pose
 
-        Sets each actuated joint, then walks the two-joint fixed tendons (c1 q1 + c2 q2 = 0: the
-        rolling-joint twins and the DIP couplings) until every coupled joint follows.
-        """
+    def set_hand_joints(self, values: np.ndarray, addresses: np.ndarray, per_actuator: np.ndarray) -> None:
+        """Write actuator-space joint values into `values` (qpos with jnt_qposadr, or qvel with
+        jnt_dofadr): each actuated joint, then the joints the two-joint fixed tendons couple to it
+        (c1 q1 + c2 q2 = 0: the rolling-joint twins and the DIP couplings), walked until every
+        coupled joint follows. The relation is linear, so velocities follow the same way."""
         m = self.model
         known: set[int] = set()
-        for act, value in enumerate(pose):
+        for act, value in enumerate(per_actuator):
             joint = int(m.actuator_trnid[act, 0])
-            data.qpos[m.jnt_qposadr[joint]] = value
+            values[addresses[joint]] = value
             known.add(joint)
+        changed = True
+        while changed:
+            changed = False
+            for (j1, c1), (j2, c2) in self._joint_couplings():
+                for (src, cs), (dst, cd) in (((j1, c1), (j2, c2)), ((j2, c2), (j1, c1))):
+                    if src in known and dst not in known:
+                        values[addresses[dst]] = -cs / cd * values[addresses[src]]
+                        known.add(dst)
+                        changed = True
+
+    def _joint_couplings(self) -> list[tuple[tuple[int, float], tuple[int, float]]]:
+        m = self.model
         pairs = []
         for t in range(m.ntendon):
             adr, num = m.tendon_adr[t], m.tendon_num[t]
@@ -107,16 +124,7 @@ class Scene:
                 pairs.append(
                     ((int(m.wrap_objid[adr]), m.wrap_prm[adr]), (int(m.wrap_objid[adr + 1]), m.wrap_prm[adr + 1]))
                 )
-        changed = True
-        while changed:
-            changed = False
-            for (j1, c1), (j2, c2) in pairs:
-                for (src, cs), (dst, cd) in (((j1, c1), (j2, c2)), ((j2, c2), (j1, c1))):
-                    if src in known and dst not in known:
-                        data.qpos[m.jnt_qposadr[dst]] = -cs / cd * data.qpos[m.jnt_qposadr[src]]
-                        known.add(dst)
-                        changed = True
-        data.ctrl[:] = pose
+        return pairs
 
     def place_ball(self, data: mujoco.MjData, rng: np.random.Generator | None = None) -> None:
         """Put the ball at rest on the palm's optimal point (with a small random offset if rng).

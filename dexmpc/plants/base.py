@@ -7,20 +7,24 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dexmpc.sensing.markers import MarkerFrame
+
 
 @dataclass(frozen=True)
 class Observation:
     """What the plant reports at `time` (s, simulated or wall-clock).
 
-    A simulated plant of the planner's own model reports its true state (`state`, as
-    rollout_backend.get_state packs it: time, qpos, qvel, act) and its sensors; later plants
-    report what they can measure (e.g. marker points, dexmpc/sensing/markers.py) and leave the
-    rest None."""
+    `state`: the true simulator state (as rollout_backend.get_state packs it: time, qpos, qvel,
+    act), only from a plant that simulates the planner's own model. `sensordata`: a simulated
+    plant's true sensors in the planner model's layout (matched by name): what the metrics, the
+    full-state estimator and the drop check read, never the paper's sensing. `markers`: the
+    motion-capture frames that arrived since the last observation (dexmpc/sensing/markers.py),
+    from a plant that has markers. What a plant cannot give is None (or no frames)."""
 
     time: float
     state: np.ndarray | None = None
     sensordata: np.ndarray | None = None
-    markers: np.ndarray | None = None
+    markers: tuple[MarkerFrame, ...] = ()
 
 
 class Plant(ABC):
@@ -62,6 +66,10 @@ class Plant(ABC):
         """Run the scenario's hook after a control period (e.g. the next throw). Returns
         "continue", "reset" (the plant was re-posed: restart the plan) or "stop"."""
         return "continue"
+
+    def describe(self) -> dict:
+        """What the run JSON records of this plant (config.plant)."""
+        return {"name": type(self).__name__}
 
     def close(self) -> None:  # noqa: B027 (optional hook)
         """Release what the plant holds."""

@@ -1,5 +1,9 @@
-"""SimPlant: the plant simulated in MuJoCo (by default the planner's own model), stepped at its
-timestep, with divergence recovery and the scenario hooks only a simulation runs."""
+"""SimPlant: the plant simulated in MuJoCo, stepped at its timestep, with divergence recovery, the
+scenario hooks only a simulation runs and, optionally, motion-capture markers on the ball.
+
+By default it simulates the planner's own scene; a twin (dexmpc/plants/twin.py) gives it another
+scene (the authors' MJCF, or ours with perturbed physics), whose sensors are read in the
+planner's layout by name (SensorMap)."""
 
 from __future__ import annotations
 
@@ -11,6 +15,8 @@ import numpy as np
 from dexmpc.models.scene import Scene
 from dexmpc.planners.rollout_backend import get_state
 from dexmpc.plants.base import Observation, Plant
+from dexmpc.plants.mapping import SensorMap
+from dexmpc.sensing.markers import MarkerCapture, MarkerFrame
 
 # an episode whose plant diverges more often than this ends with PlantDiverged
 MAX_PLANT_DIVERGENCES = 3
@@ -27,33 +33,57 @@ class PlantDiverged(RuntimeError):
 
 
 class Scenario(Protocol):
-    """What a simulation does to the plant beyond the controller's commands (a Task provides it)."""
+    """What a simulation does to the plant beyond the controller's commands (a Task provides it).
+    It gets the plant's scene: a twin's layout differs from the planner's."""
 
-    def on_reset(self, data: mujoco.MjData, rng: np.random.Generator) -> None: ...
+    def on_reset(self, scene: Scene, data: mujoco.MjData, rng: np.random.Generator) -> None: ...
 
-    def after_control_step(self, data: mujoco.MjData, rng: np.random.Generator) -> str: ...
+    def after_control_step(self, scene: Scene, data: mujoco.MjData, rng: np.random.Generator) -> str: ...
 
 
 class SimPlant(Plant):
-    """The scene's hand and ball simulated on `model` (default: the scene's, the planner's own).
+    """`scene`'s hand and ball simulated (the planner's own scene, or a twin's).
 
     `initial_ctrl` is the hand's initial pose (as controls); `scenario` (e.g. the task) may move
-    the ball at a reset and after each control period (catching's throws)."""
+    the ball at a reset and after each control period (catching's throws). `planner_model`: the
+    model whose sensor layout observations use (None: the scene's own, which then also reports its
+    true state). `markers`: capture the ball's markers at `marker_rate_hz` of plant time."""
 
     def __init__(
         self,
         scene: Scene,
         initial_ctrl: np.ndarray,
-        model: mujoco.MjModel | None = None,
         scenario: Scenario | None = None,
+        *,
+        planner_model: mujoco.MjModel | None = None,
+        markers: MarkerCapture | None = None,
+        marker_rate_hz: float = 100.0,
+        name: str = "sim",
+        details: dict | None = None,
     ) -> None:
         self.scene = scene
-        self.model = model or scene.model
+        self.model = scene.model
         self.data = mujoco.MjData(self.model)
         self.initial_ctrl = np.asarray(initial_ctrl, dtype=float)
         self.scenario = scenario
         self.rng = np.random.default_rng(0)
         self._divergences = 0
+        # a plant of the planner's own model reports its true state; a twin only its sensors
+        self.reports_state = planner_model is None or planner_model is self.model
+        self.sensor_map = SensorMap(self.model, planner_model or self.model)
+        self.markers = markers
+        self.marker_period = 1.0 / marker_rate_hz
+        self._next_capture = 0.0
+        self._frames: list[MarkerFrame] = []
+        self._ball_body = self.model.body("ball").id
+        self.name = name
+        self.details = dict(details or {})
+
+    def describe(self) -> dict:
+        out = {"name": self.name, **self.details}
+        if self.markers is not None:
+            out["markers"] = {"rate_hz": 1.0 / self.marker_period, **self.markers.noise.model_dump()}
+        return out
 
     @property
     def time(self) -> float:
@@ -68,8 +98,9 @@ class SimPlant(Plant):
         self._divergences = 0
         self._pose()
         if self.scenario is not None:
-            self.scenario.on_reset(self.data, self.rng)
+            self.scenario.on_reset(self.scene, self.data, self.rng)
         mujoco.mj_forward(self.model, self.data)
+        self._restart_capture()
 
     def _pose(self, time: float = 0.0) -> None:
         """At rest at `time`, the ball in the palm and the hand in its initial pose."""
@@ -90,7 +121,18 @@ class SimPlant(Plant):
             if self._diverged(time_before):
                 self._recover(t)
                 return True
+            self._capture()
         return False
+
+    def _capture(self) -> None:
+        """A marker frame of the ball when its capture time has come (the plant's rate)."""
+        if self.markers is None or self.data.time < self._next_capture - 1e-9:
+            return
+        ball = self._ball_body
+        self._frames.append(self.markers.capture(self.time, self.data.xpos[ball], self.data.xquat[ball]))
+        self._next_capture += self.marker_period
+        if self._next_capture <= self.data.time:  # a timestep longer than the marker period
+            self._next_capture = self.data.time + self.marker_period
 
     def _diverged(self, time_before: float) -> bool:
         """MuJoCo flagged bad accelerations/velocities/positions (it then resets the simulation,
@@ -111,22 +153,36 @@ class SimPlant(Plant):
         for w in DIVERGENCE_WARNINGS:
             self.data.warning[w].number = 0
         self._pose(t)
+        self._restart_capture()
 
     def observe(self) -> Observation:
+        now = float(self.data.time)
+        arrived = tuple(f for f in self._frames if f.arrival_time <= now + 1e-9)
+        if arrived:
+            self._frames = self._frames[len(arrived) :]  # frames arrive in capture order
         return Observation(
-            time=float(self.data.time),
-            state=get_state(self.model, self.data),
-            sensordata=self.data.sensordata.copy(),
+            time=now,
+            state=get_state(self.model, self.data) if self.reports_state else None,
+            sensordata=self.sensor_map(self.data.sensordata),
+            markers=arrived,
         )
 
     def replace_ball(self) -> None:
         self.scene.place_ball(self.data, self.rng)
         mujoco.mj_forward(self.model, self.data)
+        self._restart_capture()
+
+    def _restart_capture(self) -> None:
+        """The ball was moved by hand: frames of where it was are dropped, a new one taken now."""
+        self._frames.clear()
+        self._next_capture = self.time
+        self._capture()
 
     def scenario_step(self) -> str:
         if self.scenario is None:
             return "continue"
-        verdict = self.scenario.after_control_step(self.data, self.rng)
+        verdict = self.scenario.after_control_step(self.scene, self.data, self.rng)
         if verdict == "reset":
             mujoco.mj_forward(self.model, self.data)
+            self._restart_capture()
         return verdict

@@ -1,7 +1,8 @@
-"""The closed loop: plant observation -> rollouts -> costs -> best plan -> action, at 30 Hz.
+"""The closed loop: plant observation -> estimate -> rollouts -> costs -> best plan -> action, at 30 Hz.
 
-It talks to a plant (dexmpc/plants: SimPlant by default) and the planner only; stepping and
-writing the plant's state is the plant's business.
+It talks to a plant (dexmpc/plants: SimPlant of the planner's own model by default), an estimator
+(dexmpc/estimation: the plant's full state by default) and the planner only; stepping and writing
+the plant's state is the plant's business, the planner's state the estimator's.
 
 Lock-step mode runs one planner iteration per control period of simulated time (deterministic for
 a seed). Real-time mode runs the planner continuously in a thread on the wall clock while the plant
@@ -15,9 +16,10 @@ import time as wallclock
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import mujoco
 import numpy as np
 
+from dexmpc.estimation.base import Estimate, Estimator
+from dexmpc.estimation.full_state import FullStateEstimator
 from dexmpc.planners.predictive_sampling import PlannerConfig, PredictiveSampling
 from dexmpc.planners.rollout_backend import RolloutBackend
 from dexmpc.plants.base import Observation, Plant
@@ -38,29 +40,36 @@ class EpisodeResult:
     wall_time_s: float
     planner_iterations: int
     plan_times_s: list[float] = field(default_factory=list)
+    # per control step: the estimate's observation age, the age of the plan whose action was sent
+    # (s) and the planner iterations since the previous step
+    steps: dict[str, list[float]] = field(default_factory=dict)
 
 
 class ClosedLoop:
+    """`task` planned with `planner_config` on the task's scene, acting on `plant` (default: the
+    task's scene simulated, with its scenario) through `estimator` (default: full state)."""
+
     def __init__(
         self,
         task: Task,
         planner_config: PlannerConfig,
         seed: int = 0,
         nthread: int | None = None,
-        plant_model: mujoco.MjModel | None = None,
+        plant: Plant | None = None,
+        estimator: Estimator | None = None,
     ) -> None:
         self.task = task
         self.scene = task.scene
         self.model = self.scene.model
-        self.plant_model = plant_model or self.model
         self.backend = RolloutBackend(self.model, nthread)
         self.planner = PredictiveSampling(
             planner_config, self.backend, self.scene.ctrl_low, self.scene.ctrl_high, seed=seed
         )
         self.rng = np.random.default_rng(seed + 1)
-        # the plant: the scene simulated on plant_model (default: the planner's own model)
-        self.plant = SimPlant(self.scene, task.initial_ctrl(), self.plant_model, scenario=task)
+        self.plant = plant or SimPlant(self.scene, task.initial_ctrl(), scenario=task)
+        self.estimator = estimator or FullStateEstimator(self.scene)
         self.log = EpisodeLog()
+        self.steps: dict[str, list[float]] = _new_steps()
         self._planner_lock = threading.Lock()  # real-time mode: the planner thread shares the planner
 
     def close(self) -> None:
@@ -71,43 +80,71 @@ class ClosedLoop:
     def plant_divergences(self) -> int:
         return self.plant.divergences
 
+    @property
+    def exact_feedback(self) -> bool:
+        """The planner gets the plant's own state at once: observation and plan ages are zero in
+        lock-step, so they are not reported there."""
+        return isinstance(self.estimator, FullStateEstimator) and getattr(self.plant, "reports_state", False)
+
     def reset(self) -> None:
         self.plant.reset(self.rng)
+        self.estimator.reset(self.plant.time)
         self.planner.reset(self.task.initial_ctrl(), self.plant.time)
         self.log = EpisodeLog()
+        self.steps = _new_steps()
+
+    def _restart_plan(self) -> None:
+        """The plant was re-posed: the estimate and the plan start over from the initial commands."""
+        self.estimator.reset(self.plant.time)
+        with self._planner_lock:
+            self.planner.reset(self.task.initial_ctrl(), self.plant.time)
 
     def _advance(self, t_next: float) -> None:
         """The plant up to `t_next`; a plant restarted on the way restarts the plan too."""
         if self.plant.advance_to(t_next):
-            with self._planner_lock:
-                self.planner.reset(self.task.initial_ctrl(), self.plant.time)
+            self._restart_plan()
 
-    def _handle_drop(self) -> bool:
-        if not self.task.handles_drops:
-            return False
+    def _observe(self) -> Observation:
+        """This control step's observation; a dropped ball (on the plant's true sensors) is put
+        back first, where the task handles drops, and the estimate starts over."""
         obs = self.plant.observe()
-        if self.task.is_dropped(obs.sensordata):
+        if self.task.handles_drops and obs.sensordata is not None and self.task.is_dropped(obs.sensordata):
             self.log.drop_times.append(obs.time)
             self.plant.replace_ball()
-            return True
-        return False
+            self.estimator.reset(self.plant.time)
+            obs = self.plant.observe()
+        return obs
 
     def _after_step(self) -> str:
         verdict = self.plant.scenario_step()
         if verdict == "reset":
+            self.estimator.reset(self.plant.time)
             self.planner.reset(self.task.initial_ctrl(), self.plant.time)
         return verdict
+
+    def _send(self, now: float, plan_time: float, iterations: int, estimate: Estimate) -> None:
+        """The nominal's action at `now` to the plant and the estimator; the step's ages recorded."""
+        ctrl = self.planner.action(now)
+        self.plant.apply(ctrl)
+        self.estimator.apply(ctrl)
+        self.steps["observation_age_s"].append(estimate.time - estimate.measured_at)
+        self.steps["plan_age_s"].append(now - plan_time)
+        self.steps["iterations"].append(float(iterations))
 
     def _record(self, obs: Observation, breakdown: dict[str, float] | None) -> None:
         self.log.times.append(obs.time)
         self.log.sensordata.append(obs.sensordata)
         self.log.term_costs.append(breakdown or {})
 
-    def episode_metrics(self, duration: float) -> dict[str, float]:
-        """The task's metrics of the episode so far, with ``plant_divergences`` when there were any."""
+    def episode_metrics(self, duration: float, *, realtime: bool = False) -> dict[str, float]:
+        """The task's metrics of the episode so far (on the plant's true sensors), with
+        ``plant_divergences`` when there were any and the step ages' median and 99th percentile
+        (ms) and the median planner iterations per step, unless lock-step on exact feedback."""
         metrics = self.task.metrics(self.log, duration)
         if self.plant_divergences:
             metrics["plant_divergences"] = self.plant_divergences
+        if realtime or not self.exact_feedback:
+            metrics.update(step_metrics(self.steps))
         return metrics
 
     @property
@@ -115,12 +152,12 @@ class ClosedLoop:
         """Planner iterations lock-step has run so far: `iterations` per logged control step."""
         return len(self.log.times) * self.planner.config.iterations
 
-    def _plan(self, obs: Observation) -> dict[str, float]:
+    def _plan(self, estimate: Estimate) -> dict[str, float]:
         """The lock-step planning of one control period: `iterations` planner iterations from the
-        plant's observed state (each refines the nominal the previous one left)."""
-        self.task.update_targets(obs.sensordata, obs.time)
+        estimate (each refines the nominal the previous one left)."""
+        self.task.update_targets(estimate.sensordata, estimate.time)
         for _ in range(self.planner.config.iterations):
-            result = self.planner.iterate(obs.state, obs.time, self.task.objective)
+            result = self.planner.iterate(estimate.state, estimate.time, self.task.objective)
         terms = self.task.objective.term_costs(result.best_sensordata)
         return {name: float(v.sum()) for name, v in terms.items()}
 
@@ -132,13 +169,13 @@ class ClosedLoop:
         start = wallclock.perf_counter()
         plan_times = []
         for k in range(steps):
-            self._handle_drop()
-            obs = self.plant.observe()
+            obs = self._observe()
+            estimate = self.estimator.estimate(obs)
             t0 = wallclock.perf_counter()
-            breakdown = self._plan(obs)
+            breakdown = self._plan(estimate)
             plan_times.append(wallclock.perf_counter() - t0)
             self._record(obs, breakdown)
-            self.plant.apply(self.planner.action(obs.time))
+            self._send(estimate.time, estimate.time, self.planner.config.iterations, estimate)
             t_next = (k + 1) * period
             self._advance(t_next)
             if on_step is not None:
@@ -148,52 +185,64 @@ class ClosedLoop:
                 break
         wall = wallclock.perf_counter() - start
         metrics = self.episode_metrics(duration)
-        return EpisodeResult(metrics, self.log, wall, self.lockstep_iterations, plan_times)
+        return EpisodeResult(metrics, self.log, wall, self.lockstep_iterations, plan_times, self.steps)
 
     def run_realtime(self, duration: float, on_step: StepCallback | None = None) -> EpisodeResult:
-        """The planner iterates continuously in a thread; the plant follows the wall clock."""
+        """The planner iterates continuously in a thread on the latest estimate; the plant
+        follows the wall clock and gets the nominal's action every 1/30 s."""
         self.reset()
         lock = self._planner_lock
         stop = threading.Event()
-        shared = {"obs": self.plant.observe()}
-        iterations = [0]
+        failure: list[BaseException] = []
+        first = self._observe()
+        shared = {"estimate": self.estimator.estimate(first), "plan_time": first.time, "iterations": 0}
         plan_times: list[float] = []
         breakdowns: list[dict[str, float]] = [{}]
 
         def planner_loop() -> None:
-            while not stop.is_set():
-                with lock:
-                    obs = shared["obs"]  # immutable: the plant's next observation replaces it
-                t0 = wallclock.perf_counter()
-                self.task.update_targets(obs.sensordata.copy(), obs.time)
-                result = self.planner.iterate(obs.state.copy(), obs.time, self.task.objective)
-                terms = self.task.objective.term_costs(result.best_sensordata)
-                plan_times.append(wallclock.perf_counter() - t0)
-                breakdowns[0] = {name: float(v.sum()) for name, v in terms.items()}
-                iterations[0] += 1
+            try:
+                while not stop.is_set():
+                    with lock:
+                        estimate = shared["estimate"]  # immutable: the next estimate replaces it
+                    t0 = wallclock.perf_counter()
+                    self.task.update_targets(estimate.sensordata.copy(), estimate.time)
+                    result = self.planner.iterate(estimate.state.copy(), estimate.time, self.task.objective)
+                    with lock:
+                        shared["plan_time"] = estimate.time
+                        shared["iterations"] += 1
+                    terms = self.task.objective.term_costs(result.best_sensordata)
+                    plan_times.append(wallclock.perf_counter() - t0)
+                    breakdowns[0] = {name: float(v.sum()) for name, v in terms.items()}
+            except BaseException as exc:  # reported by the control loop, which stops
+                failure.append(exc)
+                stop.set()
 
         thread = threading.Thread(target=planner_loop, daemon=True)
         period = 1.0 / CONTROL_HZ
         start = wallclock.perf_counter()
         thread.start()
         k = 0
+        sent = 0
+        obs, estimate = first, shared["estimate"]
         try:
-            while self.plant.time < duration:
+            while self.plant.time < duration and not stop.is_set():
                 t_next = (k + 1) * period
-                self._handle_drop()
-                obs = self.plant.observe()
                 with lock:
-                    self.plant.apply(self.planner.action(obs.time))
+                    done = shared["iterations"]
+                    self._send(obs.time, shared["plan_time"], done - sent, estimate)
+                sent = done
                 self._record(obs, breakdowns[0])
                 self._advance(t_next)
-                with lock:
-                    shared["obs"] = self.plant.observe()
                 if on_step is not None:
                     on_step(self.plant, self.plant.time)
                 if self._after_step() == "stop":
                     duration = self.plant.time
                     break
                 k += 1
+                obs = self._observe()
+                estimate = self.estimator.estimate(obs)
+                with lock:
+                    shared["estimate"] = estimate
                 # wait for the wall clock to catch up with the plant
                 lag = start + self.plant.time - wallclock.perf_counter()
                 if lag > 0:
@@ -201,6 +250,27 @@ class ClosedLoop:
         finally:
             stop.set()
             thread.join()
+        if failure:
+            raise failure[0]
         wall = wallclock.perf_counter() - start
-        metrics = self.episode_metrics(duration)
-        return EpisodeResult(metrics, self.log, wall, iterations[0], plan_times)
+        metrics = self.episode_metrics(duration, realtime=True)
+        return EpisodeResult(metrics, self.log, wall, shared["iterations"], plan_times, self.steps)
+
+
+def _new_steps() -> dict[str, list[float]]:
+    return {"observation_age_s": [], "plan_age_s": [], "iterations": []}
+
+
+def step_metrics(steps: dict[str, list[float]]) -> dict[str, float]:
+    """Median and 99th percentile of the observation and plan ages (ms), median iterations per step."""
+    out: dict[str, float] = {}
+    for key, name in (("observation_age_s", "observation_age_ms"), ("plan_age_s", "plan_age_ms")):
+        values = np.asarray(steps.get(key, []), dtype=float)
+        values = values[np.isfinite(values)]
+        if values.size:
+            out[f"{name}_median"] = 1000.0 * float(np.median(values))
+            out[f"{name}_p99"] = 1000.0 * float(np.percentile(values, 99))
+    iterations = steps.get("iterations", [])
+    if iterations:
+        out["planner_iterations_per_step_median"] = float(np.median(iterations))
+    return out

@@ -26,9 +26,11 @@ from pydantic import ValidationError
 
 import dexmpc
 from dexmpc.cost.weights import ConfigError, load_cost_config, validation_message
+from dexmpc.estimation import build_estimator
 from dexmpc.models.scene import Scene, SceneOptions, build_scene
 from dexmpc.planners.predictive_sampling import PlannerConfig
 from dexmpc.plants.sim import SimPlant
+from dexmpc.plants.twin import build_plant
 from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop
 from dexmpc.runtime.outputs import interrupts_held, to_jsonable
 from dexmpc.runtime.spec import DEFAULT_DURATION_S, RunSpec
@@ -124,13 +126,16 @@ def planner_settings(base: PlannerConfig, overrides: dict | None, model: mujoco.
 
 @dataclass
 class _Prepared:
-    """A run's scene, task and planner, built from its RunSpec, and the config its JSON records."""
+    """A run's scene, task, planner, plant and estimator, built from its RunSpec, and the config
+    its JSON records."""
 
     scene: Scene
     task: Any
     planner: PlannerConfig
     duration: float
     config: dict
+    plant: SimPlant
+    estimator: Any
 
 
 def prepare(spec: RunSpec) -> _Prepared:
@@ -148,6 +153,15 @@ def prepare(spec: RunSpec) -> _Prepared:
     if duration is None:
         duration = float(getattr(task, "max_duration", DEFAULT_DURATION_S))
     planner_config = planner_settings(task.planner_defaults, spec.planner, scene.model)
+    plant = build_plant(spec.plant, scene, task.initial_ctrl(), task, seed=spec.seed)
+    estimator = build_estimator(
+        spec.feedback,
+        scene,
+        task.initial_ctrl(),
+        joint_feedback=spec.joint_feedback,
+        tracker=spec.tracker,
+        seed=spec.seed,
+    )
     config = {
         "task": spec.task,
         "task_options": task.describe(),
@@ -157,8 +171,9 @@ def prepare(spec: RunSpec) -> _Prepared:
         "seed": int(spec.seed),
         "duration_s": float(duration),
         "mode": "realtime" if spec.realtime else "lockstep",
+        "plant": {**plant.describe(), "feedback": estimator.describe()},
     }
-    return _Prepared(scene, task, planner_config, float(duration), config)
+    return _Prepared(scene, task, planner_config, float(duration), config, plant, estimator)
 
 
 class _Media:
@@ -218,18 +233,21 @@ def run_task(spec: RunSpec, *, on_progress: ProgressCallback | None = None) -> t
     """Run `spec` (see `RunSpec`); return ``(result, log)``. on_progress(simulated s, total s).
 
     ``result`` = {"task", "metrics", "config": {"task", "task_options", "planner", "cost", "scene",
-    "seed", "duration_s", "mode"}, "timing": {"wall_time_s", "realtime_factor", "median_plan_ms",
+    "seed", "duration_s", "mode", "plant"}, "timing": {"wall_time_s", "realtime_factor", "median_plan_ms",
     "planner_iterations", "render_s"}, "video", "interrupted", "simulated_s", "environment": {"dexmpc",
     "mujoco", "numpy", "python"} (environment_info)}, JSON-serialisable; plus "video_error" (one line)
-    when the video could not be written.
+    when the video could not be written, and "steps" (per control step: observation_age_ms,
+    plan_age_ms, iterations) unless the run is lock-step on the plant's own exact state.
 
     Raises TaskError, ConfigError or ModelLoadError (one-line messages) for bad inputs,
     PlantDiverged when the plant's simulation keeps going unstable and EpisodeInterrupted on
     Ctrl-C (or SIGTERM, see the CLI).
     """
     run = prepare(spec)
-    loop = ClosedLoop(run.task, run.planner, seed=spec.seed, nthread=spec.nthread)
-    media = _Media(spec, run.scene.model, loop.plant.data)
+    loop = ClosedLoop(
+        run.task, run.planner, seed=spec.seed, nthread=spec.nthread, plant=run.plant, estimator=run.estimator
+    )
+    media = _Media(spec, run.plant.model, run.plant.data)  # what is seen is the plant
     duration = run.duration
 
     def on_step(plant: SimPlant, now: float) -> None:
@@ -264,8 +282,21 @@ def run_task(spec: RunSpec, *, on_progress: ProgressCallback | None = None) -> t
     timing = _timing(simulated, episode.wall_time_s, episode.plan_times_s, episode.planner_iterations)
     timing["render_s"] = media.render_s
     result = _result(spec.task, episode.metrics, run.config, timing, media, simulated, interrupted=False)
+    if spec.realtime or not loop.exact_feedback:
+        result["steps"] = step_series(episode.steps)
     episode.log.frames = media.frames
     return to_jsonable(result), episode.log
+
+
+def step_series(steps: dict[str, list[float]]) -> dict[str, list[float]]:
+    """The per-control-step series of the run JSON: ages in ms (0.01 ms resolution), iterations."""
+    out = {}
+    for key, values in steps.items():
+        if key.endswith("_s"):
+            out[key[:-2] + "_ms"] = [round(1000.0 * v, 2) if np.isfinite(v) else None for v in values]
+        else:
+            out[key] = [int(v) for v in values]
+    return out
 
 
 def _timing(simulated: float, wall: float, plan_times: list[float], iterations: int | None) -> dict:

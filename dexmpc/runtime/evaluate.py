@@ -63,6 +63,8 @@ class EpisodeSpec:
     axis: str | None = None
     weights_path: str | None = None
     task_options: dict = field(default_factory=dict)
+    # RunSpec's plant, feedback and joint_feedback (empty: the planner's own model, full state)
+    plant_options: dict = field(default_factory=dict)
 
 
 def parse_tasks(text: str) -> list[str]:
@@ -100,6 +102,7 @@ def plan_episodes(
     seed: int = 0,
     weights: Mapping[str, str] | None = None,
     throws: int = 100,
+    plant_options: Mapping[str, object] | None = None,
 ) -> list[EpisodeSpec]:
     """The episodes for `tasks`, as each task's `eval_episodes` declares. duration None:
     DEFAULT_EVAL_DURATION_S, or, for a task with an `until_done_text` (catching), until it stops
@@ -134,6 +137,7 @@ def plan_episodes(
                     axis=axis,
                     weights_path=resolved.get(task),
                     task_options=options,
+                    plant_options=dict(plant_options or {}),
                 )
             )
     return specs
@@ -181,6 +185,7 @@ def run_episode(spec: EpisodeSpec) -> dict:
         weights_path=spec.weights_path,
         nthread=1,
         task_options=spec.task_options,
+        **spec.plant_options,
     )
     result, log = run_task(run)
     return {"result": result, "series": episode_series(spec.task, result, log)}

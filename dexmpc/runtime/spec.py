@@ -6,13 +6,17 @@ handed to `run_task`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
 from dexmpc.cost.weights import ConfigError, CostConfig
+from dexmpc.estimation import FEEDBACK_MODES
+from dexmpc.plants.twin import PlantSpec
 from dexmpc.runtime.closed_loop import CONTROL_HZ
 from dexmpc.runtime.outputs import check_output_path
+from dexmpc.sensing.markers import MarkerNoise
+from dexmpc.sensing.tracker import TrackerConfig
 from dexmpc.tasks.registry import get_task_class
 
 DEFAULT_DURATION_S = 120.0  # simulated seconds when neither the caller nor the task says
@@ -35,6 +39,13 @@ class RunSpec:
     planner: PlannerConfig fields that override the task's planner defaults (e.g. {"sigma": 0.2});
       shared_noise_actuators may name actuators ("index_mcp,index_pip", a list, or "all").
     realtime: planner in a thread on the wall clock instead of one iteration per control step.
+    plant: which plant the controller acts on (PlantSpec: the planner's own model by default, or a
+      twin); its `markers` set the motion-capture noise.
+    feedback: "full" (the plant's whole state) or "markers" (the paper's sensing: the ball's
+      position from the markers injected into the planner's shadow simulation; the plant then
+      captures markers, with MarkerNoise() unless plant.markers says otherwise).
+    joint_feedback: with feedback "markers", copy the plant's joint angles into the shadow (diagnosis).
+    tracker: the BallTracker's settings (None: its defaults), with feedback "markers".
     nthread: rollout threads (None: CPU count).
     viewer: also show the plant in a passive MuJoCo viewer, if one can open.
     video_path: an MP4 of the "side" camera, `video_fps` frames per simulated second.
@@ -56,6 +67,10 @@ class RunSpec:
     task_options: dict[str, Any] = field(default_factory=dict)
     planner: dict[str, Any] = field(default_factory=dict)
     realtime: bool = False
+    plant: PlantSpec = field(default_factory=PlantSpec)
+    feedback: str = "full"
+    joint_feedback: bool = False
+    tracker: TrackerConfig | None = None
     nthread: int | None = None
     viewer: bool = False
     video_path: Path | None = None
@@ -75,6 +90,12 @@ class RunSpec:
             raise ConfigError(f"duration must be at most {MAX_DURATION_S:g} s (24 h simulated; got {duration:g})")
         if self.model != "official" and self.model_path:
             raise ConfigError("a model path is only used with the official model (--model official)")
+        if self.feedback not in FEEDBACK_MODES:
+            raise ConfigError(f"unknown feedback {self.feedback!r}; choose from {', '.join(FEEDBACK_MODES)}")
+        if self.joint_feedback and self.feedback != "markers":
+            raise ConfigError("joint feedback is only used with --feedback markers (full feedback has the joints)")
+        if self.feedback == "markers" and self.plant.markers is None:
+            object.__setattr__(self, "plant", replace(self.plant, markers=MarkerNoise()))
         from dexmpc.media.video import VIDEO_SUFFIXES  # deferred: imageio, only when a spec is built
 
         check_output_path(self.video_path, "video", VIDEO_SUFFIXES)

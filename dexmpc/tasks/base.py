@@ -206,27 +206,31 @@ class Task(ABC):
     def update_targets(self, sensordata: np.ndarray, time: float) -> None:  # noqa: B027 (optional hook)
         """Called once per control step with the plant's sensors, before planning."""
 
-    def on_reset(self, data: mujoco.MjData, rng: np.random.Generator) -> None:  # noqa: B027 (optional hook)
-        """Called once after the plant is reset, before the first control step."""
+    def on_reset(self, scene: Scene, data: mujoco.MjData, rng: np.random.Generator) -> None:  # noqa: B027 (optional hook)
+        """The simulation scenario: called once after a simulated plant is reset, before the first
+        control step, with the plant's scene and data (a twin's layout is not the planner's)."""
 
-    def after_control_step(self, data: mujoco.MjData, rng: np.random.Generator) -> str:
-        """Called after each control period of plant motion. Return "continue", "reset" (the task
-        re-posed the plant: restart the planner from the hand's initial commands) or "stop"."""
+    def after_control_step(self, scene: Scene, data: mujoco.MjData, rng: np.random.Generator) -> str:
+        """The simulation scenario: called after each control period of a simulated plant's motion
+        (its scene and data). Return "continue", "reset" (the task re-posed the plant: restart
+        the planner from the hand's initial commands) or "stop"."""
         return "continue"
 
-    def floor_height(self, ball_radius: float) -> float:
-        """World z below which the ball counts as on the floor."""
-        return float(getattr(self.scene, "floor_z", -FLOOR_DEPTH)) + ball_radius + 0.005
+    def floor_height(self, ball_radius: float, scene: Scene | None = None) -> float:
+        """World z below which the ball counts as on the floor (of `scene`, default the planner's)."""
+        return float(getattr(scene or self.scene, "floor_z", -FLOOR_DEPTH)) + ball_radius + 0.005
 
-    def is_dropped(self, sensordata: np.ndarray) -> bool:
+    def is_dropped(self, sensordata: np.ndarray, scene: Scene | None = None) -> bool:
         """The ball has left the hand: more than a radius below the palm plane at its resting
         point (it fell past an edge), on the floor, or (when the task sets `drop_distance`)
-        farther than that from the palm's optimal point."""
-        r = self.scene.options.ball_radius
-        rel = self.scene.sensor(sensordata, "ball_pos")
-        world_z = self.scene.sensor(sensordata, "ball_world_pos")[2]
+        farther than that from the palm's optimal point. `scene`: whose layout `sensordata` has
+        (default: the planner's)."""
+        scene = scene or self.scene
+        r = scene.options.ball_radius
+        rel = scene.sensor(sensordata, "ball_pos")
+        world_z = scene.sensor(sensordata, "ball_world_pos")[2]
         far = self.drop_distance is not None and np.linalg.norm(rel) > self.drop_distance
-        return bool(rel[2] < -r or far or world_z < self.floor_height(r))
+        return bool(rel[2] < -r or far or world_z < self.floor_height(r, scene))
 
     @abstractmethod
     def metrics(self, log: EpisodeLog, duration: float) -> dict[str, float]:

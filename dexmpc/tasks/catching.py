@@ -101,8 +101,6 @@ class CatchingTask(Task):
         self.distribution = ThrowDistribution()
         self.results: list[bool] = []
         self.throw_log: list[dict] = []
-        self._ball_geom = scene.model.geom("ball").id
-        self._floor_geom = scene.model.geom("floor").id
         self._launched_at = 0.0
         self._contact_at: float | None = None
         self._current: Throw | None = None
@@ -131,50 +129,57 @@ class CatchingTask(Task):
         """Simulated time that always suffices for all throws."""
         return self.throws * (MAX_FLIGHT + HOLD_TIME + 0.1)
 
-    def _launch(self, data: mujoco.MjData, rng: np.random.Generator) -> None:
-        throw = sample_throw(self.scene, rng, self.distribution)
-        data.qpos[self.scene.ball_qpos] = np.concatenate([throw.position, [1.0, 0.0, 0.0, 0.0]])
-        data.qvel[self.scene.ball_qvel] = np.concatenate([throw.velocity, np.zeros(3)])
+    def _launch(self, scene: Scene, data: mujoco.MjData, rng: np.random.Generator) -> None:
+        throw = sample_throw(scene, rng, self.distribution)
+        data.qpos[scene.ball_qpos] = np.concatenate([throw.position, [1.0, 0.0, 0.0, 0.0]])
+        data.qvel[scene.ball_qvel] = np.concatenate([throw.velocity, np.zeros(3)])
         self._current = throw
         self._launched_at = float(data.time)
         self._contact_at = None
 
-    def on_reset(self, data: mujoco.MjData, rng: np.random.Generator) -> None:
+    def on_reset(self, scene: Scene, data: mujoco.MjData, rng: np.random.Generator) -> None:
         self.results, self.throw_log = [], []
-        self._launch(data, rng)
+        self._launch(scene, data, rng)
 
-    def _touching_hand(self, data: mujoco.MjData) -> bool:
+    @staticmethod
+    def _touching_hand(scene: Scene, data: mujoco.MjData) -> bool:
+        ball, floor = scene.model.geom("ball").id, scene.model.geom("floor").id
         for i in range(data.ncon):
             g1, g2 = data.contact.geom1[i], data.contact.geom2[i]
-            if self._ball_geom in (g1, g2) and self._floor_geom not in (g1, g2):
+            if ball in (g1, g2) and floor not in (g1, g2):
                 return True
         return False
 
-    def _held(self, sensordata: np.ndarray) -> bool:
-        rel = self.scene.sensor(sensordata, "ball_pos")
-        speed = np.linalg.norm(self.scene.sensor(sensordata, "ball_linvel"))
+    @staticmethod
+    def _held(scene: Scene, sensordata: np.ndarray) -> bool:
+        rel = scene.sensor(sensordata, "ball_pos")
+        speed = np.linalg.norm(scene.sensor(sensordata, "ball_linvel"))
         return bool(
             np.linalg.norm(rel) < IN_HAND_RADIUS
-            and rel[2] > -self.scene.options.ball_radius / 2
+            and rel[2] > -scene.options.ball_radius / 2
             and speed < AT_REST_SPEED
         )
 
-    def after_control_step(self, data: mujoco.MjData, rng: np.random.Generator) -> str:
+    def after_control_step(self, scene: Scene, data: mujoco.MjData, rng: np.random.Generator) -> str:
+        """Score the throw in flight on the plant's true state (`scene` is the plant's) and, when it
+        is decided, re-pose the hand and throw the next ball."""
         now = float(data.time)
-        if self._contact_at is None and self._touching_hand(data):
+        sensordata = data.sensordata
+        if self._contact_at is None and self._touching_hand(scene, data):
             self._contact_at = now
         outcome: bool | None = None
+        dropped = self.is_dropped(sensordata, scene)
         if self._contact_at is None:
-            if now - self._launched_at > MAX_FLIGHT or self.is_dropped(data.sensordata):
+            if now - self._launched_at > MAX_FLIGHT or dropped:
                 outcome = False
-        elif self.is_dropped(data.sensordata):
+        elif dropped:
             outcome = False
         elif now - self._contact_at >= HOLD_TIME:
-            outcome = self._held(data.sensordata)
+            outcome = self._held(scene, sensordata)
         if outcome is None:
             return "continue"
         assert self._current is not None
-        rel = self.scene.sensor(data.sensordata, "ball_pos")
+        rel = scene.sensor(sensordata, "ball_pos")
         self.results.append(outcome)
         self.throw_log.append(
             {
@@ -184,15 +189,15 @@ class CatchingTask(Task):
                 "touched": self._contact_at is not None,
                 "final_distance_m": float(np.linalg.norm(rel)),
                 "final_height_m": float(rel[2]),
-                "final_speed_m_s": float(np.linalg.norm(self.scene.sensor(data.sensordata, "ball_linvel"))),
+                "final_speed_m_s": float(np.linalg.norm(scene.sensor(sensordata, "ball_linvel"))),
             }
         )
         if len(self.results) >= self.throws:
             return "stop"
         # next throw: hand back to its pose, a new ball in flight
-        self.scene.set_hand_pose(data, self.initial_ctrl())
+        scene.set_hand_pose(data, self.initial_ctrl())
         data.qvel[:] = 0.0
-        self._launch(data, rng)
+        self._launch(scene, data, rng)
         return "reset"
 
     def metrics(self, log: EpisodeLog, duration: float) -> dict[str, float]:

@@ -1,0 +1,95 @@
+"""The plant and sensing flags `run` and `eval` share: which hand the controller acts on and what
+it measures (issue 17)."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from dexmpc.cli.argtypes import interval
+from dexmpc.cost.weights import ConfigError
+from dexmpc.estimation import FEEDBACK_MODES
+from dexmpc.models.official import official_hand_spec
+from dexmpc.plants.twin import PERTURBATIONS, PLANT_NAMES, PlantSpec
+from dexmpc.sensing.markers import MarkerNoise
+from dexmpc.text import one_line
+
+_FRACTION = {"ge": 0.0, "lt": 1.0}
+# flag -> (MarkerNoise field, scale from the flag's unit to the field's, the flag's limits, help)
+MARKER_FLAGS = {
+    "marker_noise_mm": ("noise_std_m", 1e-3, {"ge": 0.0, "le": 50.0}, "per-marker position noise std, mm"),
+    "occlusion": ("occluded_fraction", 1.0, _FRACTION, "share of the markers hidden by the palm"),
+    "outliers": ("outlier_fraction", 1.0, _FRACTION, "share of the points that are ghosts"),
+    "dropout": ("dropout_probability", 1.0, _FRACTION, "probability a visible marker is lost in a frame"),
+    "latency_ms": ("latency_s", 1e-3, {"ge": 0.0, "le": 1000.0}, "motion-capture latency, ms"),
+}
+
+
+def add_plant_arguments(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group(
+        "plant and sensing (default: the planner's own model with its full state; see docs/plants.md)"
+    )
+    group.add_argument(
+        "--plant",
+        choices=PLANT_NAMES,
+        default="sim",
+        help="the hand acted on: sim (the planner's model), official (the authors' MJCF as the physical "
+        "hand, with --plant-model-path) or perturbed (ours with --perturb factors)",
+    )
+    group.add_argument("--plant-model-path", metavar="PATH", help="the authors' faive_hand.xml, for --plant official")
+    group.add_argument(
+        "--perturb",
+        metavar="NAME=F,...",
+        help=f"--plant perturbed: factors on our model's physics, from {', '.join(PERTURBATIONS)} "
+        "(e.g. friction=0.7,ball_mass=1.2,kp=0.8)",
+    )
+    group.add_argument(
+        "--feedback",
+        choices=FEEDBACK_MODES,
+        default="full",
+        help="what the planner gets: full (the plant's whole state) or markers (the paper's sensing: the "
+        "ball's position from motion-capture markers injected into the planner's own simulation)",
+    )
+    group.add_argument(
+        "--joint-feedback",
+        choices=("none", "true"),
+        default="none",
+        help="with --feedback markers: none (joints from the planner's simulation alone, as on the paper's "
+        "hand) or true (the plant's joint angles, for diagnosis)",
+    )
+    defaults = MarkerNoise()
+    for flag, (name, scale, limits, text) in MARKER_FLAGS.items():
+        group.add_argument(
+            f"--{flag.replace('_', '-')}",
+            type=interval(**limits, what=flag.replace("_", " ")),
+            metavar="X",
+            help=f"with --feedback markers: {text} (default: {getattr(defaults, name) / scale:g})",
+        )
+
+
+def plant_options(args: argparse.Namespace) -> dict[str, Any]:
+    """RunSpec keyword arguments (plant, feedback, joint_feedback) from the flags; ConfigError
+    (one line) for flags that do not go together."""
+    marker_values = {
+        name: getattr(args, flag) * scale
+        for flag, (name, scale, _limits, _text) in MARKER_FLAGS.items()
+        if getattr(args, flag, None) is not None
+    }
+    if marker_values and args.feedback != "markers":
+        flags = ", ".join(f"--{f.replace('_', '-')}" for f in MARKER_FLAGS if getattr(args, f, None) is not None)
+        raise ConfigError(f"{flags}: only used with --feedback markers")
+    if args.plant_model_path and args.plant != "official":
+        raise ConfigError("--plant-model-path is only used with --plant official")
+    try:
+        markers = MarkerNoise(**marker_values) if args.feedback == "markers" else None
+    except ValueError as exc:  # pydantic's ValidationError is a ValueError
+        raise ConfigError(f"bad marker setting: {one_line(exc)}") from None
+    spec = PlantSpec(
+        args.plant,
+        model_path=args.plant_model_path,
+        perturb=args.perturb or {},
+        markers=markers,
+    )
+    if spec.model_path:  # a model that does not load fails here, before any simulation
+        official_hand_spec(spec.model_path)
+    return {"plant": spec, "feedback": args.feedback, "joint_feedback": args.joint_feedback == "true"}

@@ -1,0 +1,39 @@
+"""From what the plant reports to the state the planner plans from: observation -> estimate.
+
+`FullStateEstimator` (``--feedback full``): the plant's state, copied (a plant of the planner's
+own model) or mapped by name from its true sensors (a twin). `ShadowEstimator` (``--feedback
+markers``, the paper's setting): the planner's own simulation runs alongside the plant with the same
+commands, and only the ball's position, from motion-capture markers through `BallTracker`, is
+injected into it at the control rate."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dexmpc.estimation.base import Estimate, Estimator
+from dexmpc.estimation.full_state import FullStateEstimator
+from dexmpc.estimation.shadow import ShadowEstimator
+from dexmpc.models.scene import Scene
+from dexmpc.sensing.tracker import TrackerConfig
+
+FEEDBACK_MODES = ("full", "markers")
+
+
+def build_estimator(
+    feedback: str,
+    scene: Scene,
+    initial_ctrl: np.ndarray,
+    *,
+    joint_feedback: bool = False,
+    tracker: TrackerConfig | None = None,
+    seed: int = 0,
+) -> Estimator:
+    """The estimator of a ``--feedback`` mode for a planner on `scene`."""
+    if feedback == "full":
+        return FullStateEstimator(scene)
+    if feedback == "markers":
+        return ShadowEstimator(scene, initial_ctrl, tracker, joint_feedback=joint_feedback, seed=seed)
+    raise ValueError(f"unknown feedback {feedback!r}; choose from {', '.join(FEEDBACK_MODES)}")
+
+
+__all__ = ["FEEDBACK_MODES", "Estimate", "Estimator", "FullStateEstimator", "ShadowEstimator", "build_estimator"]

@@ -1,0 +1,100 @@
+"""``--feedback markers``: the paper's state injection ("the simulation runs alongside").
+
+The planner's own MjData, the shadow, is stepped with the commands the plant gets. At every control
+step the ball's position is set from the motion-capture tracker and its velocity from the tracker's
+filter; its orientation is held fixed (the markers do not give it, and the rolling target is then
+always the same lead ahead of it, the paper's rule) and its angular velocity zeroed. The hand's
+joints come from the shadow alone, as on the paper's hand, which measures none; ``joint_feedback``
+copies the plant's joint angles in instead, for diagnosis.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+from dexmpc.estimation.base import Estimate, Estimator
+from dexmpc.estimation.injection import write_ball, write_joints
+from dexmpc.models.scene import Scene
+from dexmpc.planners.rollout_backend import get_state
+from dexmpc.plants.base import Observation
+from dexmpc.sensing.markers import MARKER_RADIUS
+from dexmpc.sensing.tracker import BallTracker, TrackerConfig
+
+
+class ShadowEstimator(Estimator):
+    name = "markers"
+
+    def __init__(
+        self,
+        scene: Scene,
+        initial_ctrl: np.ndarray,
+        tracker: TrackerConfig | None = None,
+        *,
+        joint_feedback: bool = False,
+        seed: int = 0,
+    ) -> None:
+        self.scene = scene
+        self.model = scene.model
+        self.data = mujoco.MjData(self.model)
+        self.initial_ctrl = np.asarray(initial_ctrl, dtype=float)
+        self.tracker_config = tracker or TrackerConfig()
+        self.joint_feedback = joint_feedback
+        self.seed = seed
+        self.resets = 0
+        self.tracker = self._new_tracker()
+        self._fixed_quat = np.array([1.0, 0.0, 0.0, 0.0])
+        self.fits = 0  # marker frames the tracker fitted a sphere to
+        self.frames = 0
+
+    def _new_tracker(self) -> BallTracker:
+        radius = self.scene.options.ball_radius + MARKER_RADIUS
+        return BallTracker(radius, self.tracker_config, seed=self.seed + self.resets)
+
+    def describe(self) -> dict:
+        return {
+            "name": self.name,
+            "joint_feedback": self.joint_feedback,
+            "tracker": self.tracker_config.model_dump(),
+        }
+
+    def reset(self, time: float) -> None:
+        """The shadow at rest in the hand's initial pose, the ball on its resting point; a new track."""
+        self.resets += 1
+        self.tracker = self._new_tracker()
+        self.scene.reset(self.data)
+        self.scene.set_hand_pose(self.data, self.initial_ctrl)
+        self.data.time = time
+        mujoco.mj_forward(self.model, self.data)
+        self._fixed_quat = self.data.qpos[self.scene.ball_qpos][3:].copy()
+
+    def apply(self, ctrl: np.ndarray) -> None:
+        self.data.ctrl[:] = ctrl
+
+    def _step_to(self, t: float) -> None:
+        while self.data.time < t - 1e-9:
+            mujoco.mj_step(self.model, self.data)
+            if not (np.isfinite(self.data.qpos).all() and np.isfinite(self.data.qvel).all()):
+                ctrl = self.data.ctrl.copy()  # the shadow blew up: re-pose it, keep the command
+                self.reset(t)
+                self.data.ctrl[:] = ctrl
+                return
+        self.data.time = max(self.data.time, t)
+
+    def estimate(self, obs: Observation) -> Estimate:
+        self._step_to(obs.time)
+        for frame in obs.markers:
+            self.frames += 1
+            if self.tracker.update(frame).fit is not None:
+                self.fits += 1
+        measured_at = math.nan  # no fit yet: the shadow's ball runs on its own
+        track = self.tracker.estimate_at(obs.time)  # frames arrive after capture: never before the filter
+        if track.position is not None:
+            write_ball(self.scene, self.data, track.position, self._fixed_quat, track.velocity, np.zeros(3))
+            measured_at = track.time - track.age_s
+        if self.joint_feedback and obs.sensordata is not None:
+            write_joints(self.scene, self.data, obs.sensordata)
+        mujoco.mj_forward(self.model, self.data)
+        return Estimate(obs.time, get_state(self.model, self.data), self.data.sensordata.copy(), measured_at)
