@@ -319,6 +319,26 @@ def _seeds_text(settings: Mapping) -> str:
     return f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {', '.join(map(str, seeds))} (episode NAME@sSEED)"
 
 
+def _plant_text(plant: Mapping | None) -> str:
+    """The eval's plant and feedback in words (none recorded: the planner's own model, full state)."""
+    plant = plant or {"name": "sim", "feedback": "full"}
+    name = plant.get("name", "sim")
+    where = {
+        "sim": "plant: the planner's own model",
+        "official": f"plant: the authors' MJCF ({plant.get('model_path')})",
+        "perturbed": "plant: our model perturbed ("
+        + ", ".join(f"{k} x{v:g}" for k, v in (plant.get("perturb") or {}).items())
+        + ")",
+    }.get(name, f"plant: {name}")
+    sensing = {
+        "full": "full-state feedback",
+        "markers": "the paper's sensing (ball position from markers into the planner's simulation"
+        + (", the plant's joint angles" if plant.get("joint_feedback") else ", no joint feedback")
+        + ")",
+    }.get(plant.get("feedback", "full"), str(plant.get("feedback")))
+    return f"{where}, {sensing}"
+
+
 def results_markdown(outcome: EvalOutcome, settings: Mapping, machine: Mapping, plots: Sequence[str]) -> str:
     names = [s.name for s in outcome.specs]
     tasks = list(dict.fromkeys(s.task for s in outcome.specs))
@@ -329,8 +349,8 @@ def results_markdown(outcome: EvalOutcome, settings: Mapping, machine: Mapping, 
         "# dexmpc eval: results beside the paper's Table III",
         "",
         f"Simulated time per episode: {settings['duration_text']}; {_seeds_text(settings)}; our hand model; "
-        "lock-step planning (each episode's planner iterations per 1/30 s control step are in the "
-        "Episodes table); weights: the tasks' "
+        f"{_plant_text(settings.get('plant'))}; lock-step planning (each episode's planner iterations "
+        "per 1/30 s control step are in the Episodes table); weights: the tasks' "
         "defaults (as `dexmpc run TASK` without --weights)"
         + "".join(f", {t} from {p}" for t, p in settings["weights"].items())
         + "; each episode's weights are in results.json.",
