@@ -13,7 +13,7 @@ import mujoco
 import numpy as np
 
 from dexmpc.models.scene import Scene
-from dexmpc.planners.rollout_backend import get_state
+from dexmpc.planners.rollout_backend import get_state, set_state
 from dexmpc.plants.base import Observation, Plant
 from dexmpc.plants.mapping import SensorMap
 from dexmpc.sensing.markers import MarkerCapture, MarkerFrame
@@ -75,7 +75,7 @@ class SimPlant(Plant):
         self.marker_period = 1.0 / marker_rate_hz
         self._next_capture = 0.0
         self._frames: list[MarkerFrame] = []
-        self._ball_body = self.model.body("ball").id
+        self._scratch = mujoco.MjData(self.model)  # a twin's sensors are computed here, at the state now
         self.name = name
         self.details = dict(details or {})
 
@@ -128,8 +128,8 @@ class SimPlant(Plant):
         """A marker frame of the ball when its capture time has come (the plant's rate)."""
         if self.markers is None or self.data.time < self._next_capture - 1e-9:
             return
-        ball = self._ball_body
-        self._frames.append(self.markers.capture(self.time, self.data.xpos[ball], self.data.xquat[ball]))
+        pose = self.data.qpos[self.scene.ball_qpos]  # the free joint's world pose now (xpos lags a step)
+        self._frames.append(self.markers.capture(self.time, pose[:3], pose[3:]))
         self._next_capture += self.marker_period
         if self._next_capture <= self.data.time:  # a timestep longer than the marker period
             self._next_capture = self.data.time + self.marker_period
@@ -160,12 +160,14 @@ class SimPlant(Plant):
         arrived = tuple(f for f in self._frames if f.arrival_time <= now + 1e-9)
         if arrived:
             self._frames = self._frames[len(arrived) :]  # frames arrive in capture order
-        return Observation(
-            time=now,
-            state=get_state(self.model, self.data) if self.reports_state else None,
-            sensordata=self.sensor_map(self.data.sensordata),
-            markers=arrived,
-        )
+        if self.reports_state:
+            # the planner's own model: its exact state; the sensors as the step left them (a step
+            # behind the state, as every metric so far was computed)
+            return Observation(now, get_state(self.model, self.data), self.sensor_map(self.data.sensordata), arrived)
+        # a twin: its sensors at the state now, computed aside so the simulation itself is untouched
+        set_state(self.model, self._scratch, get_state(self.model, self.data))
+        mujoco.mj_forward(self.model, self._scratch)
+        return Observation(now, None, self.sensor_map(self._scratch.sensordata), arrived)
 
     def replace_ball(self) -> None:
         self.scene.place_ball(self.data, self.rng)
