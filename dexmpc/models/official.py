@@ -34,8 +34,13 @@ OFFICIAL_ACTUATORS: dict[str, str] = {
 # (fingers +x, palm normal +z): official x -> hand y, official y -> hand x, official z -> hand -z.
 OFFICIAL_TO_HAND = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
-# Where on the palm the ball rests, in the hand frame (x, y); the height is found by ray casting.
+# Where on the palm the ball rests, in the hand frame (x, y); the height is found by lowering a
+# ball-sized sphere onto the hand with MuJoCo's own collision (see _palm_height).
 PALM_CENTER_XY = (0.065, -0.005)
+PROBE_START_Z = 0.3  # the probe starts this high above the hand frame's origin, clear of the hand
+PROBE_TOLERANCE = 1e-6  # m: the probe stops this close to the hand
+PROBE_MAX_STEPS = 200
+DEFAULT_BALL_RADIUS = 0.0325  # the scene's ball (scene.BALL_RADIUS); the scene passes its own
 
 
 class ModelLoadError(RuntimeError):
@@ -63,8 +68,9 @@ def _inline_includes(path: Path, seen: set[Path] | None = None) -> str:
     return re.sub(r'<include\s+file="([^"]+)"\s*/>', replace, text)
 
 
-def official_hand_spec(path: str | Path) -> HandSpec:
-    """The official P0 MJCF, its root turned into the hand frame."""
+def official_hand_spec(path: str | Path, ball_radius: float = DEFAULT_BALL_RADIUS) -> HandSpec:
+    """The official P0 MJCF, its root turned into the hand frame; its palm_center is where a ball of
+    `ball_radius` resting above PALM_CENTER_XY touches the hand."""
     path = Path(path).expanduser().resolve()
     if not path.is_file():
         raise ModelLoadError(f"official model not found: {path}")
@@ -86,7 +92,7 @@ def official_hand_spec(path: str | Path) -> HandSpec:
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, OFFICIAL_TO_HAND.flatten())
     official.body("root").quat = quat
-    palm = np.array([*PALM_CENTER_XY, _palm_height(official)])
+    palm = np.array([*PALM_CENTER_XY, _palm_height(official, ball_radius)])
     return HandSpec(official, "root", OFFICIAL_TO_HAND.copy(), palm)
 
 
@@ -104,14 +110,35 @@ def _check_hand(spec: mujoco.MjSpec, path: Path) -> None:
         )
 
 
-def _palm_height(spec: mujoco.MjSpec) -> float:
-    """Height (hand z) of the palm surface under PALM_CENTER_XY, by a ray cast from above."""
-    model = spec.compile()  # root already turned into the hand frame, not yet tilted
+def _palm_height(spec: mujoco.MjSpec, ball_radius: float) -> float:
+    """Height (hand z) of the palm surface under PALM_CENTER_XY where a ball of `ball_radius` rests.
+
+    MuJoCo collides a mesh by its convex hull, not by its triangles (a ray cast on the triangles
+    finds the palm's hollow, 12.6 mm below the hull), so a ball-sized sphere is lowered onto the hand
+    with mj_geomDistance, the collider's own signed distance: each step drops it by its distance to
+    the nearest colliding geom, which cannot overshoot since that distance shrinks at most as fast as
+    the sphere falls. Returns the touch point's height below the sphere's centre."""
+    probe_spec = spec.copy()  # root already turned into the hand frame, not yet tilted
+    probe = probe_spec.worldbody.add_body(name="resting_probe", mocap=True)
+    probe.add_geom(name="resting_probe", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[ball_radius, 0, 0])
+    model = probe_spec.compile()
     data = mujoco.MjData(model)
-    mujoco.mj_forward(model, data)
-    start = np.array([*PALM_CENTER_XY, 0.3])
-    geomid = np.array([-1], dtype=np.int32)
-    dist = mujoco.mj_ray(model, data, start, np.array([0.0, 0.0, -1.0]), None, 1, -1, geomid)
-    if dist < 0:
-        raise ModelLoadError("could not find the palm surface of the official model")
-    return float(start[2] - dist)
+    probe_geom = model.geom("resting_probe").id
+    colliding = [
+        g for g in range(model.ngeom) if g != probe_geom and (model.geom_contype[g] or model.geom_conaffinity[g])
+    ]
+    if not colliding:
+        raise ModelLoadError("could not find the palm surface of the official model: no colliding geoms")
+    height = PROBE_START_Z
+    for _ in range(PROBE_MAX_STEPS):
+        data.mocap_pos[0] = [*PALM_CENTER_XY, height]
+        mujoco.mj_kinematics(model, data)
+        gap = min(mujoco.mj_geomDistance(model, data, probe_geom, g, PROBE_START_Z, None) for g in colliding)
+        if gap < 0 and height == PROBE_START_Z:
+            raise ModelLoadError("could not find the palm surface of the official model: probe starts inside it")
+        if gap < PROBE_TOLERANCE:
+            return float(height - ball_radius)
+        height -= gap
+        if height < -PROBE_START_Z:
+            break
+    raise ModelLoadError("could not find the palm surface of the official model under the palm centre")

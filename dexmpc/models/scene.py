@@ -160,7 +160,7 @@ def _hand(options: SceneOptions) -> HandSpec:
     elif options.hand == "official":
         if not options.model_path:
             raise ModelLoadError("--model official needs --model-path PATH to faive_hand.xml")
-        hand = official_hand_spec(options.model_path)
+        hand = official_hand_spec(options.model_path, options.ball_radius)
     else:
         raise ModelLoadError(f"unknown hand model {options.hand!r} (choose 'ours' or 'official')")
     return hand
