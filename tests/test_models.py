@@ -239,6 +239,7 @@ def test_official_moving_mass_matches_ours(official, ours):
 
 def test_official_ball_rests_in_the_palm(official):
     dist, data = _ball_distance_after_hold(official)
-    # measured 4.8 cm after 1 s, still creeping toward the fingertips (5.0 cm at rest after 3 s)
-    assert dist < 0.05
+    # measured 5.3 cm after 1 s, still creeping toward the fingertips (5.5 cm at rest after 3 s): it
+    # settles where it did before the resting point moved 12.6 mm up onto the palm's hull
+    assert dist < 0.06
     assert not RollingTask(official).is_dropped(data.sensordata)
