@@ -47,7 +47,7 @@ from dexmpc.cli.argtypes import (
 from dexmpc.cli.plant_args import add_plant_arguments, plant_options
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.official import ModelLoadError
-from dexmpc.planners.predictive_sampling import PlannerConfig
+from dexmpc.planners.registry import config_type, owners, parameter_field, planner_names
 from dexmpc.runtime.bench import bench_planner
 from dexmpc.runtime.bench_tracker import bench_tracker
 from dexmpc.runtime.closed_loop import PlantDiverged
@@ -56,11 +56,12 @@ from dexmpc.runtime.outputs import check_output_path, interrupts_held, write_jso
 from dexmpc.runtime.spec import RunSpec
 from dexmpc.sensing.markers import MarkerNoise
 from dexmpc.tasks.base import TaskError
-from dexmpc.tasks.registry import task_names
+from dexmpc.tasks.registry import get_task_class, task_names
 from dexmpc.tasks.registry import task_options as accepted_task_options
 from dexmpc.text import one_line
 
-# `dexmpc run --flag` (dest) -> PlannerConfig field; each flag's type (limits) and help come from the field
+# `dexmpc run --flag` (dest) -> planner config field (dexmpc.planners: the shared sampling ones, then
+# each planner's own); each flag's type (limits) and help come from the field
 PLANNER_FLAGS = {
     "order": "order",
     "knots": "num_knots",
@@ -70,6 +71,11 @@ PLANNER_FLAGS = {
     "plan_iterations": "iterations",
     "noise_correlation": "noise_correlation",
     "shared_actuators": "shared_noise_actuators",  # names, resolved against the model by run_task
+    "temperature": "temperature",
+    "ess_fraction": "ess_fraction",
+    "elites": "num_elites",
+    "std_min": "std_min",
+    "smoothing": "smoothing",
 }
 
 
@@ -86,7 +92,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _ks(text: str) -> list[int]:
-    parse = from_field(PlannerConfig.model_fields["num_samples"])
+    parse = from_field(parameter_field("num_samples"))
     parts = [p.strip() for p in text.split(",") if p.strip()]
     if not parts:
         raise argparse.ArgumentTypeError("give at least one K, e.g. 10,32,64")
@@ -175,11 +181,17 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--weights", metavar="FILE", help="weights TOML merged over the task's defaults")
     run.add_argument("--nthread", type=integer(1), help="rollout threads (default: CPU count)")
     add_plant_arguments(run)
-    plan = run.add_argument_group("planner (default: the task's, Table I unless tuned; see the README)")
+    plan = run.add_argument_group("planner (default: the task's, Table I unless tuned; see docs/planners.md)")
+    plan.add_argument(
+        "--planner",
+        choices=planner_names(),
+        help="sampling planner: ps (Predictive Sampling), mppi or cem (default: the task's, ps); "
+        "another than the task's keeps the task's K, T, knots, order, sigma and iterations",
+    )
     for flag, name in PLANNER_FLAGS.items():
         if flag == "shared_actuators":  # actuator names, not the field's indices: its own flag, below
             continue
-        field = PlannerConfig.model_fields[name]
+        field = parameter_field(name)
         plan.add_argument(f"--{flag.replace('_', '-')}", type=from_field(field), help=field.description)
     plan.add_argument(
         "--shared-actuators",
@@ -200,14 +212,17 @@ def build_parser() -> argparse.ArgumentParser:
         "planner",
         help="planner iteration vs. raw rollout time, and the largest K at 30 Hz",
         description=(
-            "Time Predictive Sampling iterations and raw rollouts on the rolling scene for each K, "
+            "Time a planner's iterations and raw rollouts on the rolling scene for each K, "
             "find the largest K whose iteration fits 1/30 s, and the lock-step real-time factor."
         ),
         allow_abbrev=False,
     )
     planner.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    planner.add_argument(
+        "--planner", choices=planner_names(), default="ps", help="the planner timed: ps, mppi or cem (default: ps)"
+    )
     planner.add_argument("--ks", type=_ks, default=[10, 32, 64], help="candidate counts K (default: 10,32,64)")
-    horizon = from_field(PlannerConfig.model_fields["horizon"])
+    horizon = from_field(parameter_field("horizon"))
     planner.add_argument("--horizon", type=horizon, default=25, help="steps T (default: 25)")
     planner.add_argument("--iterations", type=integer(1), default=60, help="timed iterations per K (default: 60)")
     planner.add_argument("--nthread", type=integer(1), help="rollout threads (default: CPU count)")
@@ -392,8 +407,22 @@ def _run_task_options(args: argparse.Namespace) -> dict:
 
 
 def _planner_overrides(args: argparse.Namespace) -> dict:
-    """The planner flags given, as PlannerConfig fields."""
-    return {field: getattr(args, flag) for flag, field in PLANNER_FLAGS.items() if getattr(args, flag) is not None}
+    """--planner and the planner flags given, as planner settings (`name` and config fields);
+    ConfigError (one line) for a flag of another planner than the one chosen (or the task's)."""
+    given = {flag: field for flag, field in PLANNER_FLAGS.items() if getattr(args, flag) is not None}
+    name = args.planner or get_task_class(args.task).defaults_for(**_axis_option(args))[1].name
+    for flag, field in given.items():
+        if field not in config_type(name).model_fields:
+            chosen = f"--planner {name}" if args.planner else f"the {args.task} task's planner, {name}"
+            raise ConfigError(
+                f"--{flag.replace('_', '-')} is a parameter of {' and '.join(owners(field))}, not of {chosen}"
+            )
+    overrides = {field: getattr(args, flag) for flag, field in given.items()}
+    return {"name": args.planner, **overrides} if args.planner else overrides
+
+
+def _axis_option(args: argparse.Namespace) -> dict:
+    return {"axis": args.axis} if args.axis is not None else {}
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -466,6 +495,7 @@ def _cmd_bench_planner(args: argparse.Namespace) -> int:
             nthread=args.nthread,
             rtf_duration=args.rtf_duration,
             warmup_s=args.warmup,
+            planner=args.planner,
             on_progress=status,
         )
     _print_bench(result, Console())

@@ -21,14 +21,14 @@ import numpy as np
 
 from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.planners import spline
-from dexmpc.planners.predictive_sampling import PlannerConfig, PredictiveSampling
+from dexmpc.planners.registry import build_planner, planner_config
 from dexmpc.planners.rollout_backend import RolloutBackend
 from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop
 from dexmpc.runtime.episode import run_task
 from dexmpc.runtime.spec import RunSpec
 from dexmpc.tasks.registry import REFERENCE_TASK, make_task
 
-K_MAX = 4096  # PlannerConfig's upper bound on num_samples
+K_MAX = 4096  # the planner configs' upper bound on num_samples
 BUDGET_S = 1.0 / CONTROL_HZ
 
 Progress = Callable[[str], None]
@@ -75,13 +75,16 @@ class _Measurement:
 
 
 class PlannerBench:
-    """Times PredictiveSampling.iterate and RolloutBackend.run from one warmed-up rolling state."""
+    """Times a planner's iterate (`planner`: ps, mppi or cem, with the rolling task's shared
+    settings and its own defaults) and RolloutBackend.run from one warmed-up rolling state."""
 
-    def __init__(self, horizon: int = 25, nthread: int | None = None, warmup_s: float = 2.0, seed: int = 0) -> None:
+    def __init__(
+        self, horizon: int = 25, nthread: int | None = None, warmup_s: float = 2.0, seed: int = 0, planner: str = "ps"
+    ) -> None:
         self.scene = build_scene(SceneOptions(hand="ours"))
         name, options = REFERENCE_TASK
         self.task = make_task(name, self.scene, None, **options)
-        self.base_config = self.task.planner_defaults.model_copy(update={"horizon": horizon})
+        self.base_config = planner_config({"name": planner, "horizon": horizon}, self.task.planner_defaults)
         warm = ClosedLoop(self.task, self.task.planner_defaults, seed=seed, nthread=nthread)
         try:
             if warmup_s > 0:
@@ -108,8 +111,8 @@ class PlannerBench:
     def measure(self, k: int, iterations: int, max_seconds: float = 8.0) -> _Measurement:
         """Median planner iteration and raw rollout time for K candidates (after one warm-up call
         each); stops early after `max_seconds` if at least 3 iterations ran."""
-        config = self.base_config.model_copy(update={"num_samples": k})
-        planner = PredictiveSampling(config, self.backend, self.scene.ctrl_low, self.scene.ctrl_high, seed=self.seed)
+        config = planner_config({"num_samples": k}, self.base_config)
+        planner = build_planner(config, self.backend, self.scene.ctrl_low, self.scene.ctrl_high, seed=self.seed)
         planner.reset(self.ctrl, self.now)
         times, candidates = planner.sample(self.now)
         steps = self.now + np.arange(config.horizon) * planner.dt
@@ -178,14 +181,15 @@ def bench_planner(
     rtf_duration: float = 10.0,
     warmup_s: float = 2.0,
     search_iterations: int = 5,
+    planner: str = "ps",
     on_progress: Progress | None = None,
 ) -> dict:
     """The whole benchmark as a JSON-serialisable dict (see module docstring)."""
     say = on_progress or (lambda _msg: None)
-    PlannerConfig(horizon=horizon)  # validates the horizon before anything runs
+    planner_config({"name": planner, "horizon": horizon})  # validates both before anything runs
     start = wallclock.perf_counter()
     say(f"warming up: {warmup_s:g} s of the rolling closed loop")
-    bench = PlannerBench(horizon=horizon, nthread=nthread, warmup_s=warmup_s)
+    bench = PlannerBench(horizon=horizon, nthread=nthread, warmup_s=warmup_s, planner=planner)
     info = machine_info(bench.nthread)
     rows = []
     try:
@@ -212,7 +216,14 @@ def bench_planner(
     if rtf_duration > 0:
         say(f"lock-step {REFERENCE_TASK[0]} task for {rtf_duration:g} s")
         result, _ = run_task(
-            RunSpec(REFERENCE_TASK[0], task_options=REFERENCE_TASK[1], duration=rtf_duration, seed=0, nthread=nthread)
+            RunSpec(
+                REFERENCE_TASK[0],
+                task_options=REFERENCE_TASK[1],
+                duration=rtf_duration,
+                seed=0,
+                nthread=nthread,
+                planner={"name": planner},
+            )
         )
         lockstep = {"duration_s": rtf_duration, **result["timing"], "metrics": result["metrics"]}
     info["load_average_end"] = machine_info(bench.nthread)["load_average"]

@@ -20,8 +20,9 @@ import numpy as np
 
 from dexmpc.estimation.base import Estimate, Estimator
 from dexmpc.estimation.full_state import FullStateEstimator
-from dexmpc.planners.predictive_sampling import PlannerConfig, PredictiveSampling
+from dexmpc.planners.registry import build_planner
 from dexmpc.planners.rollout_backend import RolloutBackend
+from dexmpc.planners.sampling import SamplingConfig
 from dexmpc.plants.base import Observation, Plant
 from dexmpc.plants.sim import MAX_PLANT_DIVERGENCES, PlantDiverged, SimPlant
 from dexmpc.tasks.base import EpisodeLog, Task
@@ -46,13 +47,14 @@ class EpisodeResult:
 
 
 class ClosedLoop:
-    """`task` planned with `planner_config` on the task's scene, acting on `plant` (default: the
-    task's scene simulated, with its scenario) through `estimator` (default: full state)."""
+    """`task` planned with `planner_config` (any planner: ps, mppi, cem) on the task's scene,
+    acting on `plant` (default: the task's scene simulated, with its scenario) through
+    `estimator` (default: full state)."""
 
     def __init__(
         self,
         task: Task,
-        planner_config: PlannerConfig,
+        planner_config: SamplingConfig,
         seed: int = 0,
         nthread: int | None = None,
         plant: Plant | None = None,
@@ -62,9 +64,7 @@ class ClosedLoop:
         self.scene = task.scene
         self.model = self.scene.model
         self.backend = RolloutBackend(self.model, nthread)
-        self.planner = PredictiveSampling(
-            planner_config, self.backend, self.scene.ctrl_low, self.scene.ctrl_high, seed=seed
-        )
+        self.planner = build_planner(planner_config, self.backend, self.scene.ctrl_low, self.scene.ctrl_high, seed=seed)
         self.rng = np.random.default_rng(seed + 1)
         self.plant = plant or SimPlant(self.scene, task.initial_ctrl(), scenario=task)
         self.estimator = estimator or FullStateEstimator(self.scene)
@@ -162,7 +162,7 @@ class ClosedLoop:
         return {name: float(v.sum()) for name, v in terms.items()}
 
     def run_lockstep(self, duration: float, on_step: StepCallback | None = None) -> EpisodeResult:
-        """`iterations` planner iterations (PlannerConfig) per 1/30 s of simulated time."""
+        """`iterations` planner iterations (the planner config's) per 1/30 s of simulated time."""
         self.reset()
         period = 1.0 / CONTROL_HZ
         steps = round(duration * CONTROL_HZ)

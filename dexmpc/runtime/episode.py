@@ -28,7 +28,8 @@ import dexmpc
 from dexmpc.cost.weights import ConfigError, load_cost_config, validation_message
 from dexmpc.estimation import build_estimator
 from dexmpc.models.scene import Scene, SceneOptions, build_scene
-from dexmpc.planners.predictive_sampling import PlannerConfig
+from dexmpc.planners.registry import planner_config
+from dexmpc.planners.sampling import SamplingConfig
 from dexmpc.plants.sim import SimPlant
 from dexmpc.plants.twin import build_plant
 from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop
@@ -110,18 +111,22 @@ def actuator_indices(model: mujoco.MjModel, actuators: Any) -> tuple[int, ...] |
     return tuple(indices)
 
 
-def planner_settings(base: PlannerConfig, overrides: dict | None, model: mujoco.MjModel) -> PlannerConfig:
-    """`base` with the PlannerConfig fields in `overrides` (shared_noise_actuators may name the
-    model's actuators); ConfigError (one line) for a bad value."""
+def planner_settings(base: SamplingConfig, overrides: dict | None, model: mujoco.MjModel) -> SamplingConfig:
+    """`base` with the planner settings in `overrides`: `name` (ps, mppi, cem; another planner
+    than base's keeps only base's shared sampling settings) and that planner's parameters
+    (shared_noise_actuators may name the model's actuators); ConfigError (one line) for an unknown
+    planner, a parameter of another planner or a bad value."""
     if not overrides:
         return base
     overrides = dict(overrides)
     if "shared_noise_actuators" in overrides:
         overrides["shared_noise_actuators"] = actuator_indices(model, overrides["shared_noise_actuators"])
     try:
-        return PlannerConfig(**{**base.model_dump(), **overrides})
+        return planner_config(overrides, base)
     except ValidationError as exc:
         raise ConfigError(f"bad planner setting {validation_message(exc)}") from None
+    except ValueError as exc:  # PlannerError
+        raise ConfigError(str(exc)) from None
 
 
 @dataclass
@@ -131,7 +136,7 @@ class _Prepared:
 
     scene: Scene
     task: Any
-    planner: PlannerConfig
+    planner: SamplingConfig
     duration: float
     config: dict
     plant: SimPlant

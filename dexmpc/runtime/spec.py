@@ -36,7 +36,8 @@ class RunSpec:
     weights_path: a weights TOML merged over the task's default cost.
     cost: a validated cost config to use instead of the task default (wins over weights_path).
     task_options: extra keyword options for the task (e.g. {"throws": 100}); axis goes in `axis`.
-    planner: PlannerConfig fields that override the task's planner defaults (e.g. {"sigma": 0.2});
+    planner: planner settings over the task's defaults: `name` (ps, mppi, cem) and its parameters
+      (e.g. {"sigma": 0.2} or {"name": "cem", "num_elites": 4});
       shared_noise_actuators may name actuators ("index_mcp,index_pip", a list, or "all").
     realtime: planner in a thread on the wall clock instead of one iteration per control step.
     plant: which plant the controller acts on (PlantSpec: the planner's own model by default, or a

@@ -19,7 +19,8 @@ from dexmpc.cost.residuals import Targets
 from dexmpc.cost.weights import TERM_NAMES, ConfigError, CostConfig, Weights
 from dexmpc.models.p0_params import ACTUATOR_NAMES
 from dexmpc.models.scene import FLOOR_DEPTH, Scene
-from dexmpc.planners.predictive_sampling import PlannerConfig
+from dexmpc.planners.registry import planner_config
+from dexmpc.planners.sampling import SamplingConfig
 
 # A relaxed cupped hand that cradles the ball on a palm tilted fingertips-down (rad, per actuator).
 HOLD_POSE = np.array([1.2, 0.0, 0.3, 0.4, 0.6, 0.4, 0.6, 0.4, 0.6, 0.4, 0.6])
@@ -87,7 +88,7 @@ class Task(ABC):
     # The TOML of the task's defaults (see DEFAULTS_DIR/*.toml); a subclass's file is merged over
     # its parent task's, so it states only what differs. None: no data of its own.
     defaults_file: ClassVar[Path | None] = None
-    planner_defaults: PlannerConfig = PlannerConfig()  # set from defaults_file
+    planner_defaults: SamplingConfig = planner_config({})  # set from defaults_file (default: Predictive Sampling)
     default_cost: CostConfig = CostConfig()  # set from defaults_file
     scene_overrides: ClassVar[dict] = {}  # SceneOptions fields this task needs (e.g. an arm)
     handles_drops: bool = True  # the loop re-places a dropped ball; a task may manage it itself
@@ -135,13 +136,13 @@ class Task(ABC):
         return _defaults_data(cls)
 
     @classmethod
-    def defaults_for(cls, **options: object) -> tuple[CostConfig, PlannerConfig]:
+    def defaults_for(cls, **options: object) -> tuple[CostConfig, SamplingConfig]:
         """The default cost and planner settings for these task options (a task may tune them per
         option, e.g. rolling per axis, with `option_defaults`). A weights file is merged over this cost."""
         return cls.default_cost, cls.planner_defaults
 
     @classmethod
-    def option_defaults(cls, option: str, value: str) -> tuple[CostConfig, PlannerConfig]:
+    def option_defaults(cls, option: str, value: str) -> tuple[CostConfig, SamplingConfig]:
         """The defaults with the data's [<option>."<value>"] table (weights, planner) merged over them."""
         return _option_defaults(cls, option, value)
 
@@ -299,24 +300,25 @@ def _cost(table: Mapping, what: str) -> CostConfig:
         raise ConfigError(f"{what}: {exc}") from None
 
 
-def _planner(table: Mapping, what: str) -> PlannerConfig:
+def _planner(table: Mapping, what: str, base: SamplingConfig | None = None) -> SamplingConfig:
+    """A [planner] table (`name`, default ps, and its parameters) over `base`."""
     table = dict(table)
     shared = table.get("shared_noise_actuators")
     if shared is not None:  # actuator names in the data
         table["shared_noise_actuators"] = tuple(ACTUATOR_NAMES.index(n) for n in shared)
     try:
-        return PlannerConfig.model_validate(table)
+        return planner_config(table, base)
     except ValueError as exc:
         raise ConfigError(f"{what}: {exc}") from None
 
 
 @functools.cache
-def _option_defaults(cls: type[Task], option: str, value: str) -> tuple[CostConfig, PlannerConfig]:
+def _option_defaults(cls: type[Task], option: str, value: str) -> tuple[CostConfig, SamplingConfig]:
     data = cls.defaults_data()
     table = data.get(option, {}).get(value, {})
     what = f"{cls.name} defaults [{option}.{value!r}]"
     cost = _cost(_merged(data, {"weights": table.get("weights", {})}), what)
-    planner = _planner(_merged(data.get("planner", {}), table.get("planner", {})), what)
+    planner = _planner(table.get("planner", {}), what, base=cls.planner_defaults)
     return cost, planner
 
 

@@ -14,7 +14,7 @@ import numpy as np
 from dexmpc.cost.residuals import axis_angle_quat, quat_multiply
 from dexmpc.cost.weights import CostConfig
 from dexmpc.models.scene import Scene
-from dexmpc.planners.predictive_sampling import PlannerConfig
+from dexmpc.planners.sampling import SamplingConfig
 from dexmpc.tasks.base import (
     DEFAULTS_DIR,
     AdaptGoal,
@@ -70,7 +70,7 @@ class RollingTask(Task):
         self._lead = axis_angle_quat(self.axis, LEAD_ANGLE)
 
     @classmethod
-    def defaults_for(cls, axis: str = "-y", **options: object) -> tuple[CostConfig, PlannerConfig]:
+    def defaults_for(cls, axis: str = "-y", **options: object) -> tuple[CostConfig, SamplingConfig]:
         return cls.option_defaults("axis", parse_axis(axis))
 
     @classmethod

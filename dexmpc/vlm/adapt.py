@@ -50,7 +50,7 @@ from PIL import Image
 
 from dexmpc.cost.weights import ConfigError, CostConfig
 from dexmpc.models.scene import SceneOptions
-from dexmpc.planners.predictive_sampling import PlannerConfig
+from dexmpc.planners.sampling import SamplingConfig
 from dexmpc.runtime.episode import run_task, to_jsonable
 from dexmpc.runtime.spec import SEED_LIMIT, RunSpec
 from dexmpc.tasks.registry import get_task_class
@@ -189,7 +189,7 @@ def session_options(settings: AdaptSettings) -> dict[str, Any]:
     return ({"axis": axis} if axis else {}) | dict(settings.task_options)
 
 
-def task_defaults(settings: AdaptSettings) -> tuple[CostConfig, PlannerConfig]:
+def task_defaults(settings: AdaptSettings) -> tuple[CostConfig, SamplingConfig]:
     """The task's default cost and planner for the session's options (rolling: per axis)."""
     return get_task_class(settings.task).defaults_for(**session_options(settings))
 

@@ -1,0 +1,96 @@
+"""MPPI (model-predictive path integral control): the new nominal is the cost-weighted mean.
+
+Candidates are drawn as Predictive Sampling draws them (the re-timed nominal kept as candidate 0,
+K - 1 samples with noise sigma * half the control range). Each gets the weight
+exp(-(J - min J) / lambda), normalised; diverged ones (J = +inf) weigh nothing. The new nominal is
+the weighted mean of the candidates' knots. lambda is fixed (`temperature`) or, by default,
+adapted at each iteration so that the weights' effective sample size 1 / sum(w^2) is
+`ess_fraction` of the finite candidates: the raw costs of our tasks span orders of magnitude
+between tasks and over an episode, so no one fixed lambda fits them all.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+
+from dexmpc.planners.sampling import SamplingConfig, SamplingPlanner
+
+GRID = 48  # log-spaced temperatures per pass of the effective-sample-size search (two passes)
+SPAN_NATS = 12.0  # the search brackets [smallest gap, largest gap] widened by e^12 each way
+
+
+class MPPIConfig(SamplingConfig):
+    """MPPI: the sampling parameters and the temperature lambda."""
+
+    name: Literal["mppi"] = Field("mppi", description="the planner: ps, mppi or cem")
+    temperature: float | None = Field(
+        None, gt=0.0, le=1e12, description="mppi: temperature lambda, fixed (default: adapted to --ess-fraction)"
+    )
+    ess_fraction: float = Field(
+        0.25, gt=0.0, le=1.0, description="mppi: the effective sample size lambda is adapted to, a share of K"
+    )
+
+
+def mppi_weights(costs: np.ndarray, temperature: float) -> np.ndarray:
+    """Normalised weights exp(-(J - min J) / lambda), 0 for non-finite J; uniform if all are non-finite."""
+    costs = np.asarray(costs, dtype=float)
+    finite = np.isfinite(costs)
+    weights = np.zeros(costs.shape)
+    if not finite.any():
+        return np.full(costs.shape, 1.0 / costs.size)
+    weights[finite] = np.exp(-(costs[finite] - costs[finite].min()) / temperature)
+    return weights / weights.sum()
+
+
+def effective_sample_size(weights: np.ndarray) -> float:
+    """1 / sum(w^2) of normalised weights: 1 when one candidate has all the weight, K when uniform."""
+    return float(1.0 / np.sum(np.square(weights)))
+
+
+def temperature_for(costs: np.ndarray, ess: float) -> float:
+    """The smallest lambda (within a few per cent) whose weights reach an effective sample size of
+    `ess` (capped at the finite candidates): a log-spaced grid, then a finer grid in the bracket."""
+    finite = np.asarray(costs, dtype=float)
+    finite = finite[np.isfinite(finite)]
+    gaps = finite - finite.min() if finite.size else finite
+    positive = gaps[gaps > 0]
+    if positive.size == 0:  # all equal: every lambda gives the same (uniform) weights
+        return 1.0
+    target = min(ess, float(finite.size))
+    lo, hi = np.log(positive.min()) - SPAN_NATS, np.log(positive.max()) + SPAN_NATS
+    for _ in range(2):
+        logs = np.linspace(lo, hi, GRID)
+        w = np.exp(-gaps[None, :] / np.exp(logs)[:, None])
+        w /= w.sum(axis=1, keepdims=True)
+        ess_at = 1.0 / np.sum(w * w, axis=1)  # rises with lambda
+        reached = np.flatnonzero(ess_at >= target * (1.0 - 1e-9))
+        i = int(reached[0]) if reached.size else GRID - 1
+        lo, hi = logs[max(i - 1, 0)], logs[i]
+    return float(np.exp(hi))
+
+
+class MPPI(SamplingPlanner):
+    config_type = MPPIConfig
+    config: MPPIConfig
+
+    def reset_params(self) -> None:
+        self.temperature = self.config.temperature  # the last lambda used (None before the first update)
+
+    def sample_knots(self, centre: np.ndarray) -> np.ndarray:
+        return self.around(centre, self.noise_scale)
+
+    def weights(self, costs: np.ndarray) -> np.ndarray:
+        """This iteration's weights (and lambda, kept in `temperature`)."""
+        lam = self.config.temperature
+        if lam is None:
+            lam = temperature_for(costs, self.config.ess_fraction * np.isfinite(costs).sum())
+        self.temperature = lam
+        return mppi_weights(costs, lam)
+
+    def update(self, candidates: np.ndarray, costs: np.ndarray) -> np.ndarray:
+        if not np.isfinite(costs).any():
+            return candidates[0]
+        return np.tensordot(self.weights(costs), candidates, axes=1)

@@ -1,0 +1,196 @@
+"""What every sampling planner shares: a spline plan, re-timed to now, K candidates rolled out, costed.
+
+Each iteration: re-time the nominal spline to now (knots at now + k * H / (S - 1), values taken
+from the previous nominal), let the algorithm draw K candidate knot sets around it
+(`sample_knots`), clamp them to the control limits, roll all K out for T steps from the current
+state, cost each with the objective it is given (candidates whose rollout diverges, non-finite or
+exploding state, cost +inf), and let the algorithm make the new nominal from the candidates and
+their costs (`update`). The action at a time is the nominal's value there.
+
+An algorithm (Predictive Sampling, MPPI, CEM: one file each) supplies only `sample_knots` and
+`update`, plus `reset_params` / `retime_params` if it keeps a distribution beside the nominal;
+the split follows hydrax's sample_knots / update_params.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Annotated, ClassVar
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from dexmpc.planners import spline
+from dexmpc.planners.rollout_backend import RolloutBackend
+
+# cost of a candidate trajectory batch: sensordata (K, T, ns) -> (K,)
+CostFn = Callable[[np.ndarray], np.ndarray]
+
+DIVERGED_STATE = 1e4  # |state| beyond this counts as a blown-up simulation
+
+
+class SamplingConfig(BaseModel):
+    """Table I parameters every sampling planner has: spline order O, knots S, candidates K,
+    horizon T (steps), noise sigma; how many iterations lock-step runs per control period; and
+    the shared part of the noise. Each algorithm's config adds its own parameters and its `name`."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    name: str = Field("", description="the planner: ps, mppi or cem")
+    order: int = Field(0, ge=0, le=3, description="spline order O: 0 zero-order hold .. 3 cubic")
+    num_knots: int = Field(5, ge=1, le=64, description="spline knots S")
+    num_samples: int = Field(10, ge=1, le=4096, description="candidates K (the nominal + K-1 samples)")
+    horizon: int = Field(25, ge=1, le=2000, description="rollout steps T")
+    sigma: float = Field(0.1, ge=0.0, le=10.0, description="noise, x half the control range (cem: its starting std)")
+    # Lock-step planner iterations per 1/30 s control period. MuJoCo MPC (and our real-time mode)
+    # iterates as fast as it can, several times per control period (real-time mode here: ~5 for
+    # K=10, T=25 on 2 cores), so 1 understates what a real-time planner does; Table I says nothing.
+    iterations: int = Field(1, ge=1, le=64, description="lock-step planner iterations per 1/30 s control period")
+    # Fraction rho of each knot's noise variance shared by all actuators: noise = sqrt(1 - rho) *
+    # independent + sqrt(rho) * one common N(0, 1) per candidate and knot, so every actuator's
+    # marginal noise is unchanged. 0 is mjpc's independent noise. Why: a motion that needs many
+    # actuators to move together (a four-finger flick) is almost never drawn independently.
+    noise_correlation: float = Field(
+        0.0, ge=0.0, lt=1.0, description="share of the noise variance drawn in common by the shared actuators"
+    )
+    # Which actuators (indices) take part in the shared draw; None: all. The others keep their
+    # independent noise (e.g. a flick of the four fingers without the thumb swinging with it).
+    shared_noise_actuators: tuple[Annotated[int, Field(ge=0)], ...] | None = Field(
+        None, description="actuators in the shared draw (indices; None: all)"
+    )
+
+    @field_validator("shared_noise_actuators")
+    @classmethod
+    def _unique(cls, value: tuple[int, ...] | None) -> tuple[int, ...] | None:
+        if value is not None and len(set(value)) != len(value):
+            raise ValueError("actuator indices must be unique")
+        return value
+
+
+@dataclass
+class PlanResult:
+    costs: np.ndarray  # (K,)
+    best: int  # the lowest-cost candidate (the new nominal itself for Predictive Sampling only)
+    best_sensordata: np.ndarray  # (T, ns)
+
+
+class SamplingPlanner(ABC):
+    """The shared machinery; subclasses implement `sample_knots` and `update`."""
+
+    config_type: ClassVar[type[SamplingConfig]] = SamplingConfig
+
+    def __init__(
+        self,
+        config: SamplingConfig,
+        backend: RolloutBackend,
+        ctrl_low: np.ndarray,
+        ctrl_high: np.ndarray,
+        seed: int = 0,
+    ) -> None:
+        self.config = config
+        self.backend = backend
+        self.low = np.asarray(ctrl_low, dtype=float)
+        self.high = np.asarray(ctrl_high, dtype=float)
+        self.half_range = 0.5 * (self.high - self.low)
+        self.noise_scale = config.sigma * self.half_range  # mjpc's scaling
+        self.dt = backend.model.opt.timestep
+        self.span = config.horizon * self.dt
+        self.rng = np.random.default_rng(seed)
+        shared = config.shared_noise_actuators
+        if shared is not None and any(i >= self.low.size for i in shared):
+            raise ValueError(f"shared_noise_actuators {list(shared)}: there are only {self.low.size} actuators")
+        self._shared = slice(None) if shared is None else np.array(shared, dtype=int)
+        # (knot times (S,), knot values (S, nu)), swapped as one object so a thread reading the
+        # action never sees new times with old values
+        self.nominal: tuple[np.ndarray, np.ndarray] = (
+            np.zeros(config.num_knots),
+            np.zeros((config.num_knots, self.low.size)),
+        )
+        self.reset_params()
+
+    # --- what an algorithm supplies -------------------------------------------------------------
+
+    @abstractmethod
+    def sample_knots(self, centre: np.ndarray) -> np.ndarray:
+        """K candidate knot sets (K, S, nu), unclamped, from the re-timed nominal `centre` (S, nu)
+        and the algorithm's parameters; candidate 0 should be `centre` itself."""
+
+    @abstractmethod
+    def update(self, candidates: np.ndarray, costs: np.ndarray) -> np.ndarray:
+        """The new nominal knots (S, nu) from the clamped candidates (K, S, nu) and their costs
+        (K,), +inf for diverged ones; candidates[0] is the re-timed nominal. May update the
+        algorithm's own parameters."""
+
+    def reset_params(self) -> None:  # noqa: B027 (optional hook: most algorithms keep only the nominal)
+        """Start the algorithm's own parameters over (the nominal has just been reset)."""
+
+    def retime_params(self, old_times: np.ndarray, new_times: np.ndarray) -> None:  # noqa: B027 (optional hook)
+        """Move the algorithm's own per-knot parameters to the new knot times."""
+
+    # --- shared ---------------------------------------------------------------------------------
+
+    @property
+    def knot_times(self) -> np.ndarray:
+        return self.nominal[0]
+
+    @property
+    def knots(self) -> np.ndarray:
+        return self.nominal[1]
+
+    def reset(self, ctrl: np.ndarray, time: float = 0.0) -> None:
+        """Nominal = hold `ctrl` over the whole horizon starting at `time`; parameters start over."""
+        knots = np.tile(np.clip(ctrl, self.low, self.high), (self.config.num_knots, 1))
+        self.nominal = (self._knot_times(time), knots)
+        self.reset_params()
+
+    def _knot_times(self, now: float) -> np.ndarray:
+        s = self.config.num_knots
+        return now + (np.arange(s) * self.span / (s - 1) if s > 1 else np.zeros(1))
+
+    def action(self, time: float) -> np.ndarray:
+        """The nominal's control at `time`."""
+        knot_times, knots = self.nominal
+        return spline.evaluate(knot_times, knots[None], np.array([time]), self.config.order)[0, 0]
+
+    def standard_noise(self, count: int) -> np.ndarray:
+        """N(0, 1) draws (count, S, nu), with `noise_correlation` of each knot's variance shared by
+        the shared actuators."""
+        cfg = self.config
+        noise = self.rng.standard_normal((count, cfg.num_knots, self.low.size))
+        if cfg.noise_correlation > 0:  # drawn only when used, so rho = 0 keeps mjpc's random stream
+            shared = self.rng.standard_normal((count, cfg.num_knots, 1))
+            rho = cfg.noise_correlation
+            noise[..., self._shared] = np.sqrt(1.0 - rho) * noise[..., self._shared] + np.sqrt(rho) * shared
+        return noise
+
+    def around(self, centre: np.ndarray, scale: np.ndarray) -> np.ndarray:
+        """`centre` and K - 1 Gaussian samples centre + scale * noise (scale: (nu,) or (S, nu))."""
+        noise = self.standard_noise(self.config.num_samples - 1)
+        return np.concatenate([centre[None], centre[None] + noise * scale])
+
+    def sample(self, now: float) -> tuple[np.ndarray, np.ndarray]:
+        """Re-timed knot times (S,) and clamped candidate knots (K, S, nu); candidate 0 is the nominal."""
+        times = self._knot_times(now)
+        knot_times, knots = self.nominal
+        centre = spline.evaluate(knot_times, knots[None], times, self.config.order)[0]
+        self.retime_params(knot_times, times)
+        candidates = self.sample_knots(centre)
+        np.clip(candidates, self.low, self.high, out=candidates)
+        return times, candidates
+
+    def iterate(self, state: np.ndarray, now: float, cost: CostFn) -> PlanResult:
+        """One planning iteration from `state` at time `now`; updates the nominal."""
+        cfg = self.config
+        times, candidates = self.sample(now)
+        steps = now + np.arange(cfg.horizon) * self.dt
+        controls = spline.evaluate(times, candidates, steps, cfg.order)
+        states, sensordata = self.backend.run(state, controls)
+        costs = np.asarray(cost(sensordata), dtype=float)
+        # column 0 of a full-physics state is the time
+        bad = ~np.isfinite(costs) | ~np.all(np.abs(states[..., 1:]) < DIVERGED_STATE, axis=(1, 2))
+        costs[bad] = np.inf
+        best = int(np.argmin(costs))
+        self.nominal = (times, self.update(candidates, costs))
+        return PlanResult(costs=costs, best=best, best_sensordata=sensordata[best].copy())
