@@ -16,7 +16,7 @@ from dexmpc.cli.argtypes import field_limits
 from dexmpc.cli.main import PLANNER_FLAGS, UsageError, _join_dashed_values, build_parser, main
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.scene import build_scene
-from dexmpc.planners.predictive_sampling import PlannerConfig
+from dexmpc.planners.registry import parameter_field
 from dexmpc.runtime.closed_loop import ClosedLoop
 from dexmpc.runtime.episode import run_task
 from dexmpc.runtime.spec import RunSpec
@@ -293,7 +293,7 @@ def _parse_planner_flag(flag: str, value: float) -> object:
 @pytest.mark.parametrize(("flag", "field"), NUMERIC_PLANNER_FLAGS)
 def test_planner_flag_limits_are_the_config_fields_limits(flag, field):
     """Each end: an inclusive limit parses, the next value beyond it (or an exclusive limit) does not."""
-    info = PlannerConfig.model_fields[field]
+    info = parameter_field(field)
     limits = field_limits(info)
     assert ("ge" in limits or "gt" in limits) and ("le" in limits or "lt" in limits)
     for key, bound in limits.items():
@@ -309,7 +309,7 @@ def test_planner_flag_limits_are_the_config_fields_limits(flag, field):
 def test_planner_flag_help_is_the_config_fields_description(flag, field):
     run = build_parser()._subparsers._group_actions[0].choices["run"]
     (action,) = [a for a in run._actions if a.dest == flag]
-    assert action.help == PlannerConfig.model_fields[field].description
+    assert action.help == parameter_field(field).description
 
 
 def test_iterations_flag_plans_several_times_per_control_step(tmp_path):

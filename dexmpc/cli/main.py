@@ -56,7 +56,7 @@ from dexmpc.runtime.outputs import check_output_path, interrupts_held, write_jso
 from dexmpc.runtime.spec import RunSpec
 from dexmpc.sensing.markers import MarkerNoise
 from dexmpc.tasks.base import TaskError
-from dexmpc.tasks.registry import get_task_class, task_names
+from dexmpc.tasks.registry import task_names
 from dexmpc.tasks.registry import task_options as accepted_task_options
 from dexmpc.text import one_line
 
@@ -408,21 +408,16 @@ def _run_task_options(args: argparse.Namespace) -> dict:
 
 def _planner_overrides(args: argparse.Namespace) -> dict:
     """--planner and the planner flags given, as planner settings (`name` and config fields);
-    ConfigError (one line) for a flag of another planner than the one chosen (or the task's)."""
+    ConfigError (one line) for a flag of another planner than --planner's (without --planner, the
+    planner's own settings check, in run_task, names the parameter)."""
     given = {flag: field for flag, field in PLANNER_FLAGS.items() if getattr(args, flag) is not None}
-    name = args.planner or get_task_class(args.task).defaults_for(**_axis_option(args))[1].name
+    if args.planner is None:
+        return {field: getattr(args, flag) for flag, field in given.items()}
     for flag, field in given.items():
-        if field not in config_type(name).model_fields:
-            chosen = f"--planner {name}" if args.planner else f"the {args.task} task's planner, {name}"
-            raise ConfigError(
-                f"--{flag.replace('_', '-')} is a parameter of {' and '.join(owners(field))}, not of {chosen}"
-            )
-    overrides = {field: getattr(args, flag) for flag, field in given.items()}
-    return {"name": args.planner, **overrides} if args.planner else overrides
-
-
-def _axis_option(args: argparse.Namespace) -> dict:
-    return {"axis": args.axis} if args.axis is not None else {}
+        if field not in config_type(args.planner).model_fields:
+            theirs = " and ".join(owners(field))
+            raise ConfigError(f"--{flag.replace('_', '-')} is a parameter of {theirs}, not of --planner {args.planner}")
+    return {"name": args.planner, **{field: getattr(args, flag) for flag, field in given.items()}}
 
 
 def _cmd_run(args: argparse.Namespace) -> int:

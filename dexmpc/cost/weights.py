@@ -115,6 +115,7 @@ def cost_config_from_dict(data: dict, base: CostConfig | None = None) -> CostCon
     """Merge a {weights..., norms: {...}} mapping over `base` (the task defaults) and validate."""
     base = base or CostConfig()
     data = dict(data)
+    data.pop("planner", None)  # a weights file's [planner] table is the planner's (dexmpc.runtime.episode)
     norms = data.pop("norms", {})
     weights = data.pop("weights", None)
     if weights is None:  # allow weights at the top level of the file

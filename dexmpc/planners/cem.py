@@ -13,7 +13,7 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import Field, ValidationInfo, field_validator
 
 from dexmpc.planners import spline
 from dexmpc.planners.sampling import SamplingConfig, SamplingPlanner
@@ -23,19 +23,21 @@ class CEMConfig(SamplingConfig):
     """CEM: the sampling parameters (sigma: the starting std), the elites, the std floor, smoothing."""
 
     name: Literal["cem"] = Field("cem", description="the planner: ps, mppi or cem")
-    num_elites: int = Field(3, ge=1, le=4096, description="cem: elite candidates the mean and std are fitted to")
+    num_elites: int = Field(
+        3, ge=1, le=4096, validate_default=True, description="cem: elite candidates the mean and std are fitted to"
+    )
     std_min: float = Field(0.02, ge=0.0, le=10.0, description="cem: floor on the std, x half the control range")
     smoothing: float = Field(
         0.0, ge=0.0, lt=1.0, description="cem: share of the previous mean and std kept at each update"
     )
 
-    @model_validator(mode="after")
-    def _elites_within_k(self) -> CEMConfig:
-        if self.num_elites > self.num_samples:
-            raise ValueError(
-                f"num_elites ({self.num_elites}) must be at most num_samples K ({self.num_samples})"
-            )
-        return self
+    @field_validator("num_elites")
+    @classmethod
+    def _elites_within_k(cls, value: int, info: ValidationInfo) -> int:
+        k = info.data.get("num_samples")  # validated before: the shared fields come first
+        if k is not None and value > k:
+            raise ValueError(f"the elite count must be at most K, num_samples = {k} (got {value})")
+        return value
 
 
 class CEM(SamplingPlanner):

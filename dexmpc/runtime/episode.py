@@ -25,7 +25,7 @@ import numpy as np
 from pydantic import ValidationError
 
 import dexmpc
-from dexmpc.cost.weights import ConfigError, load_cost_config, validation_message
+from dexmpc.cost.weights import ConfigError, load_cost_config, read_toml, validation_message
 from dexmpc.estimation import build_estimator
 from dexmpc.models.scene import Scene, SceneOptions, build_scene
 from dexmpc.planners.registry import planner_config
@@ -129,6 +129,20 @@ def planner_settings(base: SamplingConfig, overrides: dict | None, model: mujoco
         raise ConfigError(str(exc)) from None
 
 
+def file_planner(path: str | Path | None, base: SamplingConfig, model: mujoco.MjModel) -> SamplingConfig:
+    """`base` with the [planner] table of the weights file at `path` (if any: `name` and that
+    planner's parameters); ConfigError (one line, naming the file) for a bad one."""
+    if path is None:
+        return base
+    table = read_toml(path, "weights").get("planner", {})
+    if not isinstance(table, dict):
+        raise ConfigError(f"{path}: planner must be a table ([planner])")
+    try:
+        return planner_settings(base, table, model)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
 @dataclass
 class _Prepared:
     """A run's scene, task, planner, plant and estimator, built from its RunSpec, and the config
@@ -157,7 +171,9 @@ def prepare(spec: RunSpec) -> _Prepared:
     duration = spec.duration
     if duration is None:
         duration = float(getattr(task, "max_duration", DEFAULT_DURATION_S))
-    planner_config = planner_settings(task.planner_defaults, spec.planner, scene.model)
+    planner_config = planner_settings(
+        file_planner(spec.weights_path, task.planner_defaults, scene.model), spec.planner, scene.model
+    )
     plant = build_plant(spec.plant, scene, task.initial_ctrl(), task, seed=spec.seed)
     estimator = build_estimator(
         spec.feedback,
