@@ -18,6 +18,7 @@ from dexmpc.planners.mppi import effective_sample_size, mppi_weights, temperatur
 from dexmpc.planners.registry import PLANNERS, build_planner, planner_config
 from dexmpc.planners.rollout_backend import RolloutBackend, get_state
 from dexmpc.runtime.episode import planner_settings
+from dexmpc.runtime.evaluate import plan_episodes, run_episode
 from dexmpc.tasks.base import HOLD_POSE, ConfigError
 from dexmpc.tasks.rolling import RollingTask
 
@@ -213,3 +214,15 @@ def test_a_bad_planner_in_a_tasks_data_is_a_config_error(tmp_path):
         class BadPlanner(RollingTask):
             name = "bad_planner_test"
             defaults_file = path
+
+
+def test_eval_runs_its_episodes_with_the_planner_named():
+    (spec,) = plan_episodes(["flipping"], duration=0.1, planner="cem")
+    assert run_episode(spec)["result"]["config"]["planner"]["name"] == "cem"
+
+
+def test_a_bad_planner_table_in_an_eval_weights_file_fails_before_any_run(tmp_path, capsys):
+    weights = tmp_path / "w.toml"
+    weights.write_text('[planner]\nname = "pso"\n')
+    assert main(["eval", "--tasks", "flipping", "--weights", f"flipping={weights}", "--out", str(tmp_path / "o")]) == 2
+    assert "unknown planner 'pso'" in one_error_line(capsys.readouterr().err)

@@ -22,6 +22,7 @@ from rich.table import Table
 from dexmpc.cli import EXIT_FAILED, EXIT_INTERRUPTED, PROG
 from dexmpc.cli.argtypes import duration_seconds, integer, seed
 from dexmpc.cli.plant_args import add_plant_arguments, plant_options
+from dexmpc.planners.registry import planner_names
 from dexmpc.runtime.evaluate import (
     DEFAULT_EVAL_DURATION_S,
     EVAL_TASKS,
@@ -88,6 +89,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         help="weights TOML merged over TASK's defaults (rolling: all axes); repeat for several tasks",
     )
     parser.add_argument("--throws", metavar="N", type=integer(1), default=100, help="catching throws (default: 100)")
+    parser.add_argument(
+        "--planner",
+        choices=planner_names(),
+        help="every episode's planner, ps, mppi or cem, at each task's K, T, knots, sigma and iterations "
+        "(default: each task's; see docs/planners.md)",
+    )
     add_plant_arguments(parser)
     parser.set_defaults(func=run)
     return parser
@@ -111,7 +118,13 @@ def run(args: argparse.Namespace, episode_fn=None) -> int:
     weights = parse_weights(args.weights)
     plant = plant_options(args)
     specs = plan_seeded_episodes(
-        tasks, args.seeds, duration=args.duration, weights=weights, throws=args.throws, plant_options=plant
+        tasks,
+        args.seeds,
+        duration=args.duration,
+        weights=weights,
+        throws=args.throws,
+        plant_options=plant,
+        planner=args.planner,
     )
     out = prepare_out(args.out)
     workers = min(args.workers or os.cpu_count() or 1, len(specs))
@@ -129,6 +142,7 @@ def run(args: argparse.Namespace, episode_fn=None) -> int:
             "joint_feedback": plant["joint_feedback"],
         },
         "workers": workers,
+        **({"planner": args.planner} if args.planner else {}),
         "weights": weights,
         "out": str(out),
     }

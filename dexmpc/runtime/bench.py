@@ -111,7 +111,10 @@ class PlannerBench:
     def measure(self, k: int, iterations: int, max_seconds: float = 8.0) -> _Measurement:
         """Median planner iteration and raw rollout time for K candidates (after one warm-up call
         each); stops early after `max_seconds` if at least 3 iterations ran."""
-        config = planner_config({"num_samples": k}, self.base_config)
+        update: dict = {"num_samples": k}
+        if getattr(self.base_config, "num_elites", 0) > k:  # cem at a K below its elite count: all are elites
+            update["num_elites"] = k
+        config = planner_config(update, self.base_config)
         planner = build_planner(config, self.backend, self.scene.ctrl_low, self.scene.ctrl_high, seed=self.seed)
         planner.reset(self.ctrl, self.now)
         times, candidates = planner.sample(self.now)

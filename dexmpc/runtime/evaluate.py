@@ -33,7 +33,7 @@ from dexmpc.cost.weights import ConfigError, load_cost_config
 from dexmpc.media.plots import plot_ball_height, plot_rotation, plot_term_costs, rotation_angle, term_cost_series
 from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.runtime.bench import machine_info as bench_machine_info
-from dexmpc.runtime.episode import run_task
+from dexmpc.runtime.episode import file_planner, run_task
 from dexmpc.runtime.outputs import check_output_path, write_json, write_text_atomic
 from dexmpc.runtime.over_seeds import SEED_SEPARATOR, seeded_name, summarize, summary_markdown
 from dexmpc.runtime.pool import WorkerPool
@@ -65,6 +65,7 @@ class EpisodeSpec:
     task_options: dict = field(default_factory=dict)
     # RunSpec's plant, feedback and joint_feedback (empty: the planner's own model, full state)
     plant_options: dict = field(default_factory=dict)
+    planner: dict = field(default_factory=dict)  # RunSpec's planner settings (empty: the task's)
 
 
 def parse_tasks(text: str) -> list[str]:
@@ -103,11 +104,13 @@ def plan_episodes(
     weights: Mapping[str, str] | None = None,
     throws: int = 100,
     plant_options: Mapping[str, object] | None = None,
+    planner: str | None = None,
 ) -> list[EpisodeSpec]:
     """The episodes for `tasks`, as each task's `eval_episodes` declares. duration None:
     DEFAULT_EVAL_DURATION_S, or, for a task with an `until_done_text` (catching), until it stops
-    itself (catching: after its `throws` throws). Weights files are read here, so a bad one fails
-    before any run."""
+    itself (catching: after its `throws` throws). `planner`: every episode's planner by name (ps,
+    mppi, cem; None: the task's) at the task's shared settings. Weights files (and their [planner]
+    tables) are read here, so a bad one fails before any run."""
     weights = dict(weights or {})
     for task in tasks:
         get_task_class(task)
@@ -118,7 +121,9 @@ def plan_episodes(
         )
     resolved: dict[str, str] = {}
     for task, path in weights.items():
-        load_cost_config(path, get_task_class(task).default_cost)  # ConfigError with the reason
+        cls = get_task_class(task)
+        load_cost_config(path, cls.default_cost)  # ConfigError with the reason
+        file_planner(path, cls.planner_defaults, build_scene(SceneOptions(**cls.scene_overrides)).model)
         resolved[task] = str(Path(path).expanduser().resolve())
     eval_options = {"throws": int(throws)}
     specs: list[EpisodeSpec] = []
@@ -138,6 +143,7 @@ def plan_episodes(
                     weights_path=resolved.get(task),
                     task_options=options,
                     plant_options=dict(plant_options or {}),
+                    planner={"name": planner} if planner else {},
                 )
             )
     return specs
@@ -185,6 +191,7 @@ def run_episode(spec: EpisodeSpec) -> dict:
         weights_path=spec.weights_path,
         nthread=1,
         task_options=spec.task_options,
+        planner=spec.planner,
         **spec.plant_options,
     )
     result, log = run_task(run)
