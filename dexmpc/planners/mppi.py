@@ -18,8 +18,9 @@ from pydantic import Field
 
 from dexmpc.planners.sampling import SamplingConfig, SamplingPlanner
 
-GRID = 48  # log-spaced temperatures per pass of the effective-sample-size search (two passes)
+GRID = 128  # log-spaced temperatures the effective-sample-size search tries at once
 SPAN_NATS = 12.0  # the search brackets [smallest gap, largest gap] widened by e^12 each way
+_UNIT = np.linspace(0.0, 1.0, GRID)
 
 
 class MPPIConfig(SamplingConfig):
@@ -51,25 +52,25 @@ def effective_sample_size(weights: np.ndarray) -> float:
 
 
 def temperature_for(costs: np.ndarray, ess: float) -> float:
-    """The smallest lambda (within a few per cent) whose weights reach an effective sample size of
-    `ess` (capped at the finite candidates): a log-spaced grid, then a finer grid in the bracket."""
-    finite = np.asarray(costs, dtype=float)
-    finite = finite[np.isfinite(finite)]
-    gaps = finite - finite.min() if finite.size else finite
-    positive = gaps[gaps > 0]
+    """The lambda whose weights have an effective sample size of `ess` (capped at the finite
+    candidates): the ESS on a log-spaced grid of lambdas at once (it rises with lambda), then
+    linear interpolation of log lambda between the two grid points around `ess`."""
+    costs = np.asarray(costs, dtype=float)
+    gaps = costs[np.isfinite(costs)]
+    positive = gaps[gaps > gaps.min()] - gaps.min() if gaps.size else gaps
     if positive.size == 0:  # all equal: every lambda gives the same (uniform) weights
         return 1.0
-    target = min(ess, float(finite.size))
+    gaps = gaps - gaps.min()
+    target = min(ess, float(gaps.size))
     lo, hi = np.log(positive.min()) - SPAN_NATS, np.log(positive.max()) + SPAN_NATS
-    for _ in range(2):
-        logs = np.linspace(lo, hi, GRID)
-        w = np.exp(-gaps[None, :] / np.exp(logs)[:, None])
-        w /= w.sum(axis=1, keepdims=True)
-        ess_at = 1.0 / np.sum(w * w, axis=1)  # rises with lambda
-        reached = np.flatnonzero(ess_at >= target * (1.0 - 1e-9))
-        i = int(reached[0]) if reached.size else GRID - 1
-        lo, hi = logs[max(i - 1, 0)], logs[i]
-    return float(np.exp(hi))
+    logs = lo + (hi - lo) * _UNIT
+    w = np.exp(-gaps[None, :] / np.exp(logs)[:, None])  # (GRID, n), unnormalised
+    ess_at = np.square(w.sum(axis=1)) / np.square(w).sum(axis=1)
+    i = int(np.searchsorted(ess_at, target))
+    if i == 0 or i == GRID:
+        return float(np.exp(logs[min(i, GRID - 1)]))
+    share = (target - ess_at[i - 1]) / (ess_at[i] - ess_at[i - 1])
+    return float(np.exp(logs[i - 1] + share * (logs[i] - logs[i - 1])))
 
 
 class MPPI(SamplingPlanner):
