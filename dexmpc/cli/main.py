@@ -2,10 +2,10 @@
 
     dexmpc run TASK [--axis -y] [--duration 120] [--seed 0] [--json out.json] [--video out.mp4]
                     [--viewer] [--realtime] [--model ours|official] [--model-path PATH] [--weights FILE]
-                    [--throws 100] [--target-height M]
+                    [--throws 100] [--target-height M] [--planner ps|mppi|cem] [planner settings]
     dexmpc eval [--tasks rolling,flipping,flipping_arm,catching] [--duration 600] [--seed 0] [--out DIR]
-                [--workers N] [--weights TASK=FILE ...] [--throws 100]
-    dexmpc bench planner [--json out.json] [--ks 10,32,64] [--horizon 25] [--iterations 60]
+                [--workers N] [--weights TASK=FILE ...] [--throws 100] [--planner ps|mppi|cem]
+    dexmpc bench planner [--planner ps|mppi|cem] [--json out.json] [--ks 10,32,64] [--horizon 25] [--iterations 60]
     dexmpc bench tracker [--frames 10000] [--seed 0] [--occlusion 0.5] [--outliers 0.3] [--noise-mm 0.5]
                          [--max-speed 3] [--json out.json]
 
