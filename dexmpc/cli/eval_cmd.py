@@ -117,6 +117,7 @@ def run(args: argparse.Namespace, episode_fn=None) -> int:
     tasks = parse_tasks(args.tasks)
     weights = parse_weights(args.weights)
     plant = plant_options(args)
+    plant["plant"].check_model_loads()  # before any worker starts
     specs = plan_seeded_episodes(
         tasks,
         args.seeds,

@@ -9,7 +9,6 @@ from typing import Any
 from dexmpc.cli.argtypes import interval
 from dexmpc.cost.weights import ConfigError
 from dexmpc.estimation import FEEDBACK_MODES
-from dexmpc.models.official import official_hand_spec
 from dexmpc.plants.twin import PERTURBATIONS, PLANT_NAMES, PlantSpec
 from dexmpc.sensing.markers import MarkerNoise
 from dexmpc.text import one_line
@@ -78,8 +77,6 @@ def plant_options(args: argparse.Namespace) -> dict[str, Any]:
     if marker_values and args.feedback != "markers":
         flags = ", ".join(f"--{f.replace('_', '-')}" for f in MARKER_FLAGS if getattr(args, f, None) is not None)
         raise ConfigError(f"{flags}: only used with --feedback markers")
-    if args.plant_model_path and args.plant != "official":
-        raise ConfigError("--plant-model-path is only used with --plant official")
     try:
         markers = MarkerNoise(**marker_values) if args.feedback == "markers" else None
     except ValueError as exc:  # pydantic's ValidationError is a ValueError
@@ -90,6 +87,4 @@ def plant_options(args: argparse.Namespace) -> dict[str, Any]:
         perturb=args.perturb or {},
         markers=markers,
     )
-    if spec.model_path:  # a model that does not load fails here, before any simulation
-        official_hand_spec(spec.model_path)
     return {"plant": spec, "feedback": args.feedback, "joint_feedback": args.joint_feedback == "true"}

@@ -46,8 +46,6 @@ class ShadowEstimator(Estimator):
         self.resets = 0
         self.tracker = self._new_tracker()
         self._fixed_quat = np.array([1.0, 0.0, 0.0, 0.0])
-        self.fits = 0  # marker frames the tracker fitted a sphere to
-        self.frames = 0
 
     def _new_tracker(self) -> BallTracker:
         radius = self.scene.options.ball_radius + MARKER_RADIUS
@@ -86,9 +84,7 @@ class ShadowEstimator(Estimator):
     def estimate(self, obs: Observation) -> Estimate:
         self._step_to(obs.time)
         for frame in obs.markers:
-            self.frames += 1
-            if self.tracker.update(frame).fit is not None:
-                self.fits += 1
+            self.tracker.update(frame)
         measured_at = math.nan  # no fit yet: the shadow's ball runs on its own
         track = self.tracker.estimate_at(obs.time)  # frames arrive after capture: never before the filter
         if track.position is not None:

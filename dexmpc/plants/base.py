@@ -31,6 +31,9 @@ class Plant(ABC):
     """What the controller acts on. The closed loop only resets, commands, advances and observes it;
     scenario hooks (re-placing a dropped ball, a task's throws) are for plants that can run them."""
 
+    # True for a simulation of the planner's own model: its observations carry the exact state
+    reports_state: bool = False
+
     @abstractmethod
     def reset(self, rng: np.random.Generator) -> None:
         """Start an episode: the hand in its initial pose, the ball in place; `rng` draws the

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from dexmpc.cost.weights import ConfigError
+from dexmpc.models.official import official_hand_spec
 from dexmpc.models.scene import Scene, build_scene
 from dexmpc.plants.sim import Scenario, SimPlant
 from dexmpc.sensing.markers import MarkerCapture, MarkerNoise
@@ -123,6 +124,12 @@ class PlantSpec:
         number = isinstance(rate, int | float) and not isinstance(rate, bool)
         if not (number and math.isfinite(rate) and 1 <= rate <= 1000):
             raise ConfigError(f"marker rate must be 1 to 1000 Hz (got {rate})")
+
+    def check_model_loads(self) -> None:
+        """ModelLoadError (one line) when the twin's model does not load: for callers that start
+        workers before any plant is built (eval)."""
+        if self.name == "official":
+            official_hand_spec(self.model_path)
 
     @property
     def is_twin(self) -> bool:

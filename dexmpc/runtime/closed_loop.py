@@ -80,11 +80,11 @@ class ClosedLoop:
     def plant_divergences(self) -> int:
         return self.plant.divergences
 
-    @property
-    def exact_feedback(self) -> bool:
-        """The planner gets the plant's own state at once: observation and plan ages are zero in
-        lock-step, so they are not reported there."""
-        return isinstance(self.estimator, FullStateEstimator) and getattr(self.plant, "reports_state", False)
+    def reports_step_ages(self, realtime: bool) -> bool:
+        """Whether the run reports observation and plan ages: not in lock-step on the plant's own
+        exact state, where they are zero by construction."""
+        exact = isinstance(self.estimator, FullStateEstimator) and self.plant.reports_state
+        return realtime or not exact
 
     def reset(self) -> None:
         self.plant.reset(self.rng)
@@ -118,8 +118,7 @@ class ClosedLoop:
     def _after_step(self) -> str:
         verdict = self.plant.scenario_step()
         if verdict == "reset":
-            self.estimator.reset(self.plant.time)
-            self.planner.reset(self.task.initial_ctrl(), self.plant.time)
+            self._restart_plan()
         return verdict
 
     def _send(self, now: float, plan_time: float, iterations: int, estimate: Estimate) -> None:
@@ -143,7 +142,7 @@ class ClosedLoop:
         metrics = self.task.metrics(self.log, duration)
         if self.plant_divergences:
             metrics["plant_divergences"] = self.plant_divergences
-        if realtime or not self.exact_feedback:
+        if self.reports_step_ages(realtime):
             metrics.update(step_metrics(self.steps))
         return metrics
 

@@ -303,7 +303,7 @@ def run_task(spec: RunSpec, *, on_progress: ProgressCallback | None = None) -> t
     timing = _timing(simulated, episode.wall_time_s, episode.plan_times_s, episode.planner_iterations)
     timing["render_s"] = media.render_s
     result = _result(spec.task, episode.metrics, run.config, timing, media, simulated, interrupted=False)
-    if spec.realtime or not loop.exact_feedback:
+    if loop.reports_step_ages(spec.realtime):
         result["steps"] = step_series(episode.steps)
     episode.log.frames = media.frames
     return to_jsonable(result), episode.log
