@@ -23,6 +23,38 @@ def one_error_line(err: str) -> str:
     return lines[0]
 
 
+@pytest.fixture(scope="module")
+def scene():
+    """Our hand's ball scene (modules that need another define their own `scene`)."""
+    from dexmpc.models.scene import build_scene
+
+    return build_scene()
+
+
+@pytest.fixture(scope="module")
+def backend(scene):
+    """Rollouts on `scene`, two threads."""
+    from dexmpc.planners.rollout_backend import RolloutBackend
+
+    with RolloutBackend(scene.model, nthread=2) as b:
+        yield b
+
+
+def ball_in_motion(scene) -> mujoco.MjData:
+    """The planner tests' start: hand at rest in the hold pose, ball in the palm with a small
+    velocity, after mj_forward."""
+    import numpy as np
+
+    from dexmpc.tasks.base import HOLD_POSE
+
+    data = mujoco.MjData(scene.model)
+    scene.reset(data, np.random.default_rng(0))
+    data.qvel[scene.ball_qvel] = [0.02, -0.01, 0.0, 0.5, -1.0, 0.3]
+    data.ctrl[:] = HOLD_POSE
+    mujoco.mj_forward(scene.model, data)
+    return data
+
+
 @pytest.fixture(scope="session")
 def offscreen_rendering() -> None:
     """Skips the test when MuJoCo cannot render offscreen here (no EGL/OpenGL driver)."""

@@ -5,8 +5,8 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pytest
+from conftest import ball_in_motion
 
-from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.planners import spline
 from dexmpc.planners.predictive_sampling import PlannerConfig, PredictiveSampling
 from dexmpc.planners.rollout_backend import RolloutBackend, get_state, set_state
@@ -14,26 +14,9 @@ from dexmpc.tasks.base import HOLD_POSE
 from dexmpc.tasks.rolling import RollingTask
 
 
-@pytest.fixture(scope="module")
-def scene():
-    return build_scene(SceneOptions())
-
-
-@pytest.fixture(scope="module")
-def backend(scene):
-    with RolloutBackend(scene.model, nthread=2) as b:
-        yield b
-
-
 @pytest.fixture
 def start_state(scene):
-    """Hand at rest, ball in the palm with a small velocity, after mj_forward."""
-    data = mujoco.MjData(scene.model)
-    scene.reset(data, np.random.default_rng(0))
-    data.qvel[scene.ball_qvel] = [0.02, -0.01, 0.0, 0.5, -1.0, 0.3]
-    data.ctrl[:] = HOLD_POSE
-    mujoco.mj_forward(scene.model, data)
-    return data
+    return ball_in_motion(scene)
 
 
 def _planner(scene, backend, seed=0, **cfg) -> PredictiveSampling:

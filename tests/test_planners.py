@@ -6,17 +6,15 @@ from __future__ import annotations
 
 import json
 
-import mujoco
 import numpy as np
 import pytest
-from conftest import one_error_line
+from conftest import ball_in_motion, one_error_line
 
 from dexmpc.cli.main import main
-from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.planners.cem import CEMConfig
 from dexmpc.planners.mppi import effective_sample_size, mppi_weights, temperature_for
 from dexmpc.planners.registry import PLANNERS, build_planner, planner_config
-from dexmpc.planners.rollout_backend import RolloutBackend, get_state
+from dexmpc.planners.rollout_backend import get_state
 from dexmpc.runtime.episode import planner_settings
 from dexmpc.runtime.evaluate import plan_episodes, run_episode
 from dexmpc.tasks.base import HOLD_POSE, ConfigError
@@ -24,25 +22,8 @@ from dexmpc.tasks.rolling import RollingTask
 
 
 @pytest.fixture(scope="module")
-def scene():
-    return build_scene(SceneOptions())
-
-
-@pytest.fixture(scope="module")
-def backend(scene):
-    with RolloutBackend(scene.model, nthread=2) as b:
-        yield b
-
-
-@pytest.fixture(scope="module")
 def start_state(scene):
-    """Hand at rest, ball in the palm with a small velocity."""
-    data = mujoco.MjData(scene.model)
-    scene.reset(data, np.random.default_rng(0))
-    data.qvel[scene.ball_qvel] = [0.02, -0.01, 0.0, 0.5, -1.0, 0.3]
-    data.ctrl[:] = HOLD_POSE
-    mujoco.mj_forward(scene.model, data)
-    return get_state(scene.model, data)
+    return get_state(scene.model, ball_in_motion(scene))
 
 
 def _planner(scene, backend, seed=0, **settings):
