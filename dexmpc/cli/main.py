@@ -45,6 +45,7 @@ from dexmpc.cli.argtypes import (
     seed,
 )
 from dexmpc.cli.plant_args import add_plant_arguments, plant_options
+from dexmpc.cli.robust_args import add_robust_arguments, robust_settings
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.official import ModelLoadError
 from dexmpc.planners.registry import config_type, owners, parameter_field, planner_names
@@ -199,6 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="actuators in the shared draw: all, or comma-separated names such as index_mcp,index_pip "
         "(default: the task's; flipping_arm shares the four fingers' only)",
     )
+    add_robust_arguments(run)
     run.set_defaults(func=_cmd_run)
 
     bench = commands.add_parser(
@@ -238,6 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=2.0,
         help="closed-loop seconds before timing, for a realistic state (default: 2)",
     )
+    add_robust_arguments(planner)
     planner.set_defaults(func=_cmd_bench_planner)
     tracker = benches.add_parser(
         "tracker",
@@ -349,11 +352,12 @@ def _print_bench(result: dict, console: Console) -> None:
     console.print(info)
 
     rows = Table(title=f"planner iteration vs. raw rollout (T = {result['settings']['horizon']})", header_style="bold")
-    for name in ("K", "iterations", "plan ms", "rollout ms", "overhead ratio", "fits 30 Hz"):
+    for name in ("K", "R", "iterations", "plan ms", "rollout ms", "overhead ratio", "fits 30 Hz"):
         rows.add_column(name, justify="right")
     for row in result["planner"]:
         rows.add_row(
             str(row["k"]),
+            str(row["variants"]),
             str(row["iterations"]),
             _fmt(row["median_plan_ms"]),
             _fmt(row["median_rollout_ms"]),
@@ -437,7 +441,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         model_path=args.model_path,
         weights_path=args.weights,
         task_options=options,
-        planner=_planner_overrides(args),
+        planner={**_planner_overrides(args), **robust_settings(args)},
         realtime=realtime,
         nthread=args.nthread,
         viewer=args.viewer,
@@ -491,6 +495,7 @@ def _cmd_bench_planner(args: argparse.Namespace) -> int:
             rtf_duration=args.rtf_duration,
             warmup_s=args.warmup,
             planner=args.planner,
+            robust=robust_settings(args),
             on_progress=status,
         )
     _print_bench(result, Console())

@@ -103,11 +103,11 @@ def validation_message(exc: ValidationError) -> str:
     """A pydantic error as one line: "where: what; where: what"."""
     parts = []
     for err in exc.errors():
-        where = ".".join(str(x) for x in err["loc"]) or "file"
+        where = ".".join(str(x) for x in err["loc"])
         msg = err["msg"].removeprefix("Value error, ")
         if err["type"] == "extra_forbidden":
             msg = f"unknown key (valid: {', '.join(TERM_NAMES)})" if len(err["loc"]) == 2 else "unknown key"
-        parts.append(f"{where}: {msg}")
+        parts.append(f"{where}: {msg}" if where else msg)
     return "; ".join(parts)
 
 

@@ -32,8 +32,11 @@ class RolloutBackend:
         self.nstate = mujoco.mj_stateSize(model, STATE_SPEC)
         self._buffers: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
 
-    def run(self, initial_state: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """controls (K, T, nu) from initial_state (nstate,) -> states (K, T, nstate), sensors (K, T, ns).
+    def run(
+        self, initial_state: np.ndarray, controls: np.ndarray, models: list[mujoco.MjModel] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """controls (K, T, nu) from initial_state (nstate,) -> states (K, T, nstate), sensors (K, T, ns);
+        `models`: one per rollout (copies of this model with other parameters; default: this one).
 
         Output buffers are reused between calls of the same shape; copy them to keep them.
         """
@@ -46,7 +49,7 @@ class RolloutBackend:
         state, sensordata = self._buffers[(k, t)]
         x0 = np.broadcast_to(initial_state, (k, self.nstate))
         self._pool.rollout(
-            self.model,
+            self.model if models is None else models,
             self.datas,
             np.ascontiguousarray(x0),
             np.ascontiguousarray(controls),
@@ -54,6 +57,25 @@ class RolloutBackend:
             sensordata=sensordata,
         )
         return state, sensordata
+
+    def run_variants(
+        self, initial_state: np.ndarray, controls: np.ndarray, models: list[mujoco.MjModel], delays: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Each of K control sequences (K, T, nu) on each of R models (copies of this backend's
+        model with other parameters) -> states (K, R, T, nstate), sensors (K, R, T, ns), one batch
+        of K x R rollouts. A variant with a delay of d steps applies a sequence d steps late,
+        holding candidate 0's first control (the command in flight) until then."""
+        k, t, nu = controls.shape
+        r = len(models)
+        batch = np.empty((k, r, t, nu))
+        batch[:] = controls[:, None]
+        for i, d in enumerate(np.asarray(delays, dtype=int)):
+            if d > 0:
+                d = min(int(d), t)
+                batch[:, i, d:] = controls[:, : t - d]
+                batch[:, i, :d] = controls[0, 0]
+        states, sensordata = self.run(initial_state, batch.reshape(k * r, t, nu), models * k)
+        return states.reshape(k, r, t, -1), sensordata.reshape(k, r, t, -1)
 
     def close(self) -> None:
         self._pool.close()

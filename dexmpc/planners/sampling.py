@@ -17,12 +17,14 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Annotated, ClassVar
+from typing import Annotated, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from dexmpc.models.variations import ModelVariants, check_ranges, parse_ranges
 from dexmpc.planners import spline
+from dexmpc.planners.risk import aggregate
 from dexmpc.planners.rollout_backend import RolloutBackend
 
 # cost of a candidate trajectory batch: sensordata (K, T, ns) -> (K,)
@@ -60,6 +62,38 @@ class SamplingConfig(BaseModel):
     shared_noise_actuators: tuple[Annotated[int, Field(ge=0)], ...] | None = Field(
         None, description="actuators in the shared draw (indices; None: all)"
     )
+
+    # Randomized rollouts (docs/robust.md): every candidate rolled out on `variants` copies of the
+    # model whose parameters are drawn from `vary` ({name: (low, high)}, dexmpc/models/variations.py),
+    # its cost over them aggregated by `risk`. 1 variant: the planner's own model only, as before.
+    variants: int = Field(1, ge=1, le=64, description="model variants R each candidate is rolled out on")
+    vary: dict[str, tuple[float, float]] = Field(
+        default_factory=dict, description="parameter ranges the variants are drawn from (name: [low, high])"
+    )
+    risk: Literal["mean", "worst", "cvar", "exponential"] = Field(
+        "mean", description="how a candidate's costs on the variants make its cost"
+    )
+    risk_alpha: float = Field(0.25, gt=0.0, le=1.0, description="cvar: the share of worst variants averaged")
+    risk_aversion: float = Field(1e-3, gt=0.0, le=1e6, description="exponential: kappa, in 1 / cost units")
+    redraw_variants: bool = Field(False, description="draw new variants every planner iteration (else once)")
+    nominal_variant: bool = Field(True, description="variant 0 is the planner's own model, unvaried")
+
+    @field_validator("vary", mode="before")
+    @classmethod
+    def _ranges(cls, value: object) -> object:
+        if isinstance(value, str):
+            return parse_ranges(value)
+        if isinstance(value, dict):
+            return check_ranges(value)
+        return value
+
+    @model_validator(mode="after")
+    def _variants_vary(self) -> SamplingConfig:
+        if self.vary and self.variants == 1 and self.nominal_variant:
+            raise ValueError("vary needs variants > 1 (variant 0 is the planner's own model)")
+        if self.variants > 1 and not self.vary:
+            raise ValueError(f"variants={self.variants} needs ranges to draw them from (vary)")
+        return self
 
     @field_validator("shared_noise_actuators")
     @classmethod
@@ -108,6 +142,11 @@ class SamplingPlanner(ABC):
             np.zeros(config.num_knots),
             np.zeros((config.num_knots, self.low.size)),
         )
+        self.variants: ModelVariants | None = None
+        if config.vary:
+            self.variants = ModelVariants(
+                backend.model, config.vary, config.variants, seed=seed + 101, include_nominal=config.nominal_variant
+            )
         self.reset_params()
 
     # --- what an algorithm supplies -------------------------------------------------------------
@@ -186,11 +225,26 @@ class SamplingPlanner(ABC):
         times, candidates = self.sample(now)
         steps = now + np.arange(cfg.horizon) * self.dt
         controls = spline.evaluate(times, candidates, steps, cfg.order)
-        states, sensordata = self.backend.run(state, controls)
-        costs = np.asarray(cost(sensordata), dtype=float)
-        # column 0 of a full-physics state is the time
-        bad = ~np.isfinite(costs) | ~np.all(np.abs(states[..., 1:]) < DIVERGED_STATE, axis=(1, 2))
-        costs[bad] = np.inf
+        if self.variants is None:
+            states, sensordata = self.backend.run(state, controls)
+            costs = _rollout_costs(cost, states, sensordata)
+            best_sensordata = sensordata
+        else:
+            if cfg.redraw_variants:
+                self.variants.draw()
+            states, sensordata = self.backend.run_variants(state, controls, self.variants.models, self.variants.delays)
+            k, r, t = states.shape[:3]
+            flat = _rollout_costs(cost, states.reshape(k * r, t, -1), sensordata.reshape(k * r, t, -1))
+            costs = aggregate(flat.reshape(k, r), cfg.risk, cfg.risk_alpha, cfg.risk_aversion)
+            best_sensordata = sensordata[:, 0]  # the breakdown on variant 0 (the nominal model, by default)
         best = int(np.argmin(costs))
         self.nominal = (times, self.update(candidates, costs))
-        return PlanResult(costs=costs, best=best, best_sensordata=sensordata[best].copy())
+        return PlanResult(costs=costs, best=best, best_sensordata=best_sensordata[best].copy())
+
+def _rollout_costs(cost: CostFn, states: np.ndarray, sensordata: np.ndarray) -> np.ndarray:
+    """Each rollout's cost (N,), +inf where it diverged (non-finite cost or exploding state)."""
+    costs = np.asarray(cost(sensordata), dtype=float)
+    # column 0 of a full-physics state is the time
+    bad = ~np.isfinite(costs) | ~np.all(np.abs(states[..., 1:]) < DIVERGED_STATE, axis=(1, 2))
+    costs[bad] = np.inf
+    return costs

@@ -18,6 +18,7 @@ import numpy as np
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.official import official_hand_spec
 from dexmpc.models.scene import Scene, build_scene
+from dexmpc.models.variations import PARAMETERS, vary_model
 from dexmpc.plants.sim import Scenario, SimPlant
 from dexmpc.sensing.markers import MarkerCapture, MarkerNoise
 
@@ -25,12 +26,8 @@ PLANT_NAMES = ("sim", "official", "perturbed")
 
 # factor name -> what it scales (each factor multiplies the model's value)
 PERTURBATIONS: dict[str, str] = {
-    "friction": "sliding friction of every geom (ball and hand)",
-    "ball_mass": "the ball's mass and inertia",
-    "kp": "the position actuators' stiffness (gain and bias together)",
-    "damping": "every joint's damping",
-    "armature": "every joint's armature (reflected rotor inertia)",
-    "frictionloss": "every joint's dry friction",
+    name: PARAMETERS[name].description
+    for name in ("friction", "ball_mass", "kp", "damping", "armature", "frictionloss")
 }
 PERTURB_RANGE = (0.1, 10.0)  # a factor outside it is a typo, not a hand
 
@@ -71,25 +68,7 @@ def parse_perturbation(text: str | Mapping[str, Any]) -> dict[str, float]:
 
 def perturb_model(scene: Scene, factors: Mapping[str, float]) -> None:
     """Scale `scene.model`'s physics in place by `factors` (see PERTURBATIONS)."""
-    m = scene.model
-    ball = m.body("ball").id
-    hand_dofs = np.flatnonzero(m.dof_bodyid != ball)
-    for name, f in factors.items():
-        if name == "friction":
-            m.geom_friction[:, 0] *= f
-        elif name == "ball_mass":
-            m.body_mass[ball] *= f
-            m.body_inertia[ball] *= f
-        elif name == "kp":
-            position = m.actuator_biasprm[:, 1] != 0  # position servos: bias -kp q
-            m.actuator_gainprm[position, 0] *= f
-            m.actuator_biasprm[position, 1] *= f
-        elif name == "damping":
-            m.dof_damping[hand_dofs] *= f
-        elif name == "armature":
-            m.dof_armature[hand_dofs] *= f
-        elif name == "frictionloss":
-            m.dof_frictionloss[hand_dofs] *= f
+    vary_model(scene.model, factors)
 
 
 @dataclass(frozen=True)

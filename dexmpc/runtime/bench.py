@@ -18,7 +18,9 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+from pydantic import ValidationError
 
+from dexmpc.cost.weights import ConfigError, validation_message
 from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.planners import spline
 from dexmpc.planners.registry import build_planner, planner_config
@@ -79,12 +81,19 @@ class PlannerBench:
     settings and its own defaults) and RolloutBackend.run from one warmed-up rolling state."""
 
     def __init__(
-        self, horizon: int = 25, nthread: int | None = None, warmup_s: float = 2.0, seed: int = 0, planner: str = "ps"
+        self,
+        horizon: int = 25,
+        nthread: int | None = None,
+        warmup_s: float = 2.0,
+        seed: int = 0,
+        planner: str = "ps",
+        robust: dict | None = None,
     ) -> None:
         self.scene = build_scene(SceneOptions(hand="ours"))
         name, options = REFERENCE_TASK
         self.task = make_task(name, self.scene, None, **options)
-        self.base_config = planner_config({"name": planner, "horizon": horizon}, self.task.planner_defaults)
+        settings = {"name": planner, "horizon": horizon, **(robust or {})}
+        self.base_config = planner_config(settings, self.task.planner_defaults)
         warm = ClosedLoop(self.task, self.task.planner_defaults, seed=seed, nthread=nthread)
         try:
             if warmup_s > 0:
@@ -122,15 +131,23 @@ class PlannerBench:
         controls = np.ascontiguousarray(spline.evaluate(times, candidates, steps, config.order))
         objective = self.task.objective
 
+        variants = planner.variants
+
+        def raw() -> None:  # the same K (x R) rollouts, without the planner around them
+            if variants is None:
+                self.backend.run(self.state, controls)
+            else:
+                self.backend.run_variants(self.state, controls, variants.models, variants.delays)
+
         planner.iterate(self.state, self.now, objective)  # allocates the (K, T) buffers
-        self.backend.run(self.state, controls)
+        raw()
         plan, roll = [], []
         start = wallclock.perf_counter()
         for i in range(max(1, iterations)):
             t0 = wallclock.perf_counter()
             planner.iterate(self.state, self.now, objective)
             t1 = wallclock.perf_counter()
-            self.backend.run(self.state, controls)
+            raw()
             t2 = wallclock.perf_counter()
             plan.append(t1 - t0)
             roll.append(t2 - t1)
@@ -185,14 +202,22 @@ def bench_planner(
     warmup_s: float = 2.0,
     search_iterations: int = 5,
     planner: str = "ps",
+    robust: dict | None = None,
     on_progress: Progress | None = None,
 ) -> dict:
-    """The whole benchmark as a JSON-serialisable dict (see module docstring)."""
+    """The whole benchmark as a JSON-serialisable dict (see module docstring). `robust`: the
+    randomized-rollout settings (variants, vary, risk ...): each candidate then costs R rollouts,
+    and the raw rollouts it is compared with are the same K x R."""
     say = on_progress or (lambda _msg: None)
-    planner_config({"name": planner, "horizon": horizon})  # validates both before anything runs
+    robust = dict(robust or {})
+    try:  # validates them before anything runs
+        planner_config({"name": planner, "horizon": horizon, **robust})
+    except ValidationError as exc:
+        raise ConfigError(f"bad planner setting {validation_message(exc)}") from None
     start = wallclock.perf_counter()
     say(f"warming up: {warmup_s:g} s of the rolling closed loop")
-    bench = PlannerBench(horizon=horizon, nthread=nthread, warmup_s=warmup_s, planner=planner)
+    bench = PlannerBench(horizon=horizon, nthread=nthread, warmup_s=warmup_s, planner=planner, robust=robust)
+    variants = bench.base_config.variants
     info = machine_info(bench.nthread)
     rows = []
     try:
@@ -202,6 +227,8 @@ def bench_planner(
             rows.append(
                 {
                     "k": k,
+                    "variants": variants,
+                    "rollouts": k * variants,
                     "horizon": horizon,
                     "iterations": m.iterations,
                     "median_plan_ms": 1000 * m.plan_s,
@@ -225,7 +252,7 @@ def bench_planner(
                 duration=rtf_duration,
                 seed=0,
                 nthread=nthread,
-                planner={"name": planner},
+                planner={"name": planner, **robust},
             )
         )
         lockstep = {"duration_s": rtf_duration, **result["timing"], "metrics": result["metrics"]}
