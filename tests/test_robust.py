@@ -20,6 +20,7 @@ from dexmpc.planners.rollout_backend import get_state
 from dexmpc.tasks.base import HOLD_POSE
 
 TINY = dict(num_samples=4, num_knots=3, horizon=6, sigma=0.3)
+FINGERS = ("index", "middle", "ring", "pinky")
 
 
 @pytest.fixture(scope="module")
@@ -89,6 +90,26 @@ def test_a_palm_height_offset_moves_the_palm_along_its_normal(scene):
     vary_model(model, {"palm_height_mm": 4.0})
     palm = model.geom("palm").id
     assert model.geom_pos[palm, 2] - scene.model.geom_pos[palm, 2] == pytest.approx(0.004)
+
+
+def test_a_knuckle_height_offset_moves_the_four_finger_bases_with_the_strip(scene):
+    model = copy.copy(scene.model)
+    vary_model(model, {"knuckle_height_mm": -10.0})
+    moved = [model.body(f"{f}_base").pos[2] - scene.model.body(f"{f}_base").pos[2] for f in FINGERS]
+    moved.append(model.geom("knuckles").pos[2] - scene.model.geom("knuckles").pos[2])
+    np.testing.assert_allclose(moved, -0.010)
+
+
+def test_a_knuckle_offset_leaves_the_thumb_in_place(scene):
+    model = copy.copy(scene.model)
+    vary_model(model, {"knuckle_offset_mm": 8.0})
+    np.testing.assert_array_equal(model.body("thumb_base").pos, scene.model.body("thumb_base").pos)
+
+
+def test_a_thumb_height_offset_moves_the_thumbs_base(scene):
+    model = copy.copy(scene.model)
+    vary_model(model, {"thumb_height_mm": 8.0})
+    assert model.body("thumb_base").pos[2] - scene.model.body("thumb_base").pos[2] == pytest.approx(0.008)
 
 
 def test_ranges_parse_from_text():

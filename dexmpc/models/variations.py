@@ -43,6 +43,13 @@ PARAMETERS: dict[str, Parameter] = {
         (-45.0, 45.0),
     ),
     "palm_height_mm": Parameter("offset", "the palm surface moved along the palm normal", (-20.0, 20.0)),
+    "knuckle_height_mm": Parameter(
+        "offset", "the knuckle strip and the four fingers' bases moved along the palm normal", (-20.0, 20.0)
+    ),
+    "knuckle_offset_mm": Parameter(
+        "offset", "the knuckle strip and the four fingers' bases moved toward the fingertips (+x)", (-20.0, 20.0)
+    ),
+    "thumb_height_mm": Parameter("offset", "the thumb's base moved along the palm normal", (-20.0, 20.0)),
     "delay_steps": Parameter("steps", "commands reach the actuators this many physics steps late", (0, 5)),
 }
 MODEL_PARAMETERS = tuple(name for name, p in PARAMETERS.items() if p.kind != "steps")
@@ -56,6 +63,7 @@ _TOUCHED = (
     "geom_pos",
     "geom_quat",
     "body_mass",
+    "body_pos",
     "body_inertia",
     "actuator_gainprm",
     "actuator_biasprm",
@@ -140,6 +148,26 @@ def _palm(model: mujoco.MjModel, base: mujoco.MjModel) -> tuple[int, np.ndarray]
     return palm, centre
 
 
+def _knuckles(model: mujoco.MjModel) -> tuple[int, np.ndarray]:
+    """The knuckle strip geom and the four long fingers' base bodies (children of the palm's body)."""
+    palm, _ = _palm(model, model)
+    try:
+        strip = model.geom("knuckles").id
+    except KeyError:
+        raise ConfigError("knuckle variations need our hand model (a 'knuckles' geom)") from None
+    parent = model.geom_bodyid[palm]
+    names = {i: model.body(i).name for i in range(model.nbody) if model.body_parentid[i] == parent}
+    bases = [i for i, name in names.items() if name.endswith("_base") and name != "thumb_base"]
+    return strip, np.array(bases, dtype=int)
+
+
+def _thumb(model: mujoco.MjModel) -> int:
+    try:
+        return model.body("thumb_base").id
+    except KeyError:
+        raise ConfigError("thumb variations need our hand model (a 'thumb_base' body)") from None
+
+
 def vary_model(model: mujoco.MjModel, values: Mapping[str, float], base: mujoco.MjModel | None = None) -> None:
     """Set `model` to `base` (default: itself as it is) with `values` applied (see PARAMETERS;
     `delay_steps` is not a model property and is ignored here). `model` and `base` must be the
@@ -186,6 +214,13 @@ def vary_model(model: mujoco.MjModel, values: Mapping[str, float], base: mujoco.
         elif name == "palm_height_mm" and value != 0.0:
             palm, _ = _palm(model, base)
             model.geom_pos[palm, 2] += 1e-3 * value
+        elif name in ("knuckle_height_mm", "knuckle_offset_mm") and value != 0.0:
+            strip, bases = _knuckles(model)
+            axis = 2 if name == "knuckle_height_mm" else 0
+            model.geom_pos[strip, axis] += 1e-3 * value
+            model.body_pos[bases, axis] += 1e-3 * value
+        elif name == "thumb_height_mm" and value != 0.0:
+            model.body_pos[_thumb(model), 2] += 1e-3 * value
 
 
 class ModelVariants:
@@ -205,8 +240,13 @@ class ModelVariants:
         self.base = model
         self.ranges = check_ranges(ranges)
         self.include_nominal = include_nominal
+        # a model without our palm fails here, not in the first rollout
         if any(name.startswith("palm_") for name in self.ranges):
-            _palm(model, model)  # a model without our palm fails here, not in the first rollout
+            _palm(model, model)
+        if any(name.startswith("knuckle_") for name in self.ranges):
+            _knuckles(model)
+        if "thumb_height_mm" in self.ranges:
+            _thumb(model)
         self.rng = np.random.default_rng(seed)
         self.models = [copy.copy(model) for _ in range(count)]
         self.delays = np.zeros(count, dtype=int)
