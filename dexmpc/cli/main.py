@@ -6,6 +6,7 @@
     dexmpc eval [--tasks rolling,flipping,flipping_arm,catching] [--duration 600] [--seed 0] [--out DIR]
                 [--workers N] [--weights TASK=FILE ...] [--throws 100] [--planner ps|mppi|cem]
     dexmpc bench planner [--planner ps|mppi|cem] [--json out.json] [--ks 10,32,64] [--horizon 25] [--iterations 60]
+    dexmpc calibrate LOG... --out params.toml [--holdout LOG...] [--window 0.25] [--trials 60] [--study FILE.db]
     dexmpc bench tracker [--frames 10000] [--seed 0] [--occlusion 0.5] [--outliers 0.3] [--noise-mm 0.5]
                          [--max-speed 3] [--json out.json]
 
@@ -33,7 +34,17 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from dexmpc.cli import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_TERMINATED, EXIT_USAGE, PROG, adapt_cmd, eval_cmd, search_cmd
+from dexmpc.cli import (
+    EXIT_FAILED,
+    EXIT_INTERRUPTED,
+    EXIT_TERMINATED,
+    EXIT_USAGE,
+    PROG,
+    adapt_cmd,
+    calibrate_cmd,
+    eval_cmd,
+    search_cmd,
+)
 from dexmpc.cli.argtypes import (
     duration_seconds,
     fraction,
@@ -180,6 +191,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--model-path", metavar="PATH", help="the official P0 MJCF (faive_hand.xml)")
     run.add_argument("--weights", metavar="FILE", help="weights TOML merged over the task's defaults")
+    run.add_argument(
+        "--hand-params",
+        metavar="FILE",
+        help="plan on our model with these parameters (a TOML as `dexmpc calibrate --out` writes; "
+        "see docs/calibration.md)",
+    )
+    run.add_argument(
+        "--log",
+        metavar="FILE.npz",
+        help="write the run log `dexmpc calibrate` reads: commands, observed ball, joint measurements",
+    )
     run.add_argument("--nthread", type=integer(1), help="rollout threads (default: CPU count)")
     add_plant_arguments(run)
     plan = run.add_argument_group("planner (default: the task's, Table I unless tuned; see docs/planners.md)")
@@ -284,6 +306,7 @@ def build_parser() -> argparse.ArgumentParser:
     search_cmd.add_parser(commands)
     adapt_cmd.add_parser(commands)
     eval_cmd.add_parser(commands)
+    calibrate_cmd.add_parser(commands)
     return parser
 
 
@@ -447,6 +470,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         viewer=args.viewer,
         **plant,
         video_path=args.video,
+        hand_params=args.hand_params,
+        log_path=args.log,
     )
     stderr = Console(stderr=True)
     progress = Progress(
@@ -478,6 +503,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             write_json(args.json, result)
     if result.get("video"):
         print(f"video: {result['video']}")
+    if args.log:
+        print(f"log: {args.log}")
     if result.get("video_error"):  # the result above is complete; only the video is missing
         _error(result["video_error"])
         return EXIT_FAILED

@@ -138,3 +138,33 @@ def plot_term_costs(
     if terms:
         ax.legend(loc="upper right", fontsize="small")
     return _save(fig, path)
+
+
+def plot_ball_predictions(
+    path: str | Path,
+    times: np.ndarray,
+    observed: np.ndarray,
+    windows: Sequence[tuple[np.ndarray, Mapping[str, np.ndarray]]],
+    *,
+    title: str = "",
+) -> Path:
+    """The observed ball position (hand frame, mm) over time, one panel per axis, with predicted
+    windows drawn over it: `windows` holds (times, {label: (n, 3) predicted positions in m})."""
+    fig = _figure(10.0, 7.0)
+    axes = fig.subplots(3, 1, sharex=True)
+    colours = {}
+    for k, name in enumerate("xyz"):
+        ax = axes[k]
+        ax.plot(times, observed[:, k] * 1000.0, color="black", lw=1.0, label="observed" if k == 0 else None)
+        for t, predictions in windows:
+            for label, predicted in predictions.items():
+                colour = colours.setdefault(label, f"C{len(colours)}")
+                first = k == 0 and t is windows[0][0]
+                ax.plot(t, predicted[:, k] * 1000.0, color=colour, lw=1.4, label=label if first else None)
+        ax.set_ylabel(f"ball {name} (mm)")
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("time (s)")
+    axes[0].legend(loc="upper right", fontsize=8)
+    if title:
+        axes[0].set_title(title)
+    return _save(fig, path)

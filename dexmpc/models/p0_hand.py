@@ -105,6 +105,8 @@ def _finger_xml(f: FingerParams, p: HandParams) -> str:
     mujoco.mju_mat2Quat(quat, frame.flatten())
     # the MCP joint centre sits at (base_x, base_y); its first hinge half a spacing back
     start = np.array([f.base_x, f.base_y, -p.link_radii[0]]) - frame[:, 0] * s_mcp / 2
+    if p.knuckle_x_offset or p.knuckle_z_offset:  # the finger bases sit on the knuckle strip
+        start = start + np.array([p.knuckle_x_offset, 0.0, p.knuckle_z_offset])
     chain = _rolling_chain(f.name, f.lengths, f.masses, p.link_radii, (1.0, 0.0, 0.0), FLEX_AXIS, p, True)
     return f'<body name="{f.name}_base" pos="{_fmt(*start)}" quat="{_fmt(*quat)}">{chain}</body>'
 
@@ -121,6 +123,7 @@ def _thumb_xml(p: HandParams) -> str:
     t = p.thumb
     # The thumb's local frame: +x along the thumb, (0, -1, 0) its PIP/DIP flexion axis.
     frame = _frame(np.array(t.direction), np.array(t.flex_axis))
+    base_pos = np.add(t.base_pos, p.thumb_base_offset) if any(p.thumb_base_offset) else t.base_pos
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, frame.flatten())
     cmc_axis = frame.T @ np.array(_unit(*t.cmc_axis))
@@ -138,7 +141,7 @@ def _thumb_xml(p: HandParams) -> str:
         False,
     )
     return (
-        f'<body name="thumb_base" pos="{_fmt(*t.base_pos)}" quat="{_fmt(*quat)}">'
+        f'<body name="thumb_base" pos="{_fmt(*base_pos)}" quat="{_fmt(*quat)}">'
         f'<joint name="thumb_cmc" axis="{_fmt(*cmc_axis)}" range="{_fmt(*t.cmc_range)}"/>'
         f'<geom name="thumb_base" type="capsule" size="{t.radius:.6g}" mass="{t.masses[0]:.6g}" '
         f'fromto="0 0 0 {t.cmc_to_mcp - 0.004:.6g} 0 0" {HAND_CONTACT}/>'
@@ -151,11 +154,26 @@ def _thumb_xml(p: HandParams) -> str:
     )
 
 
+def _palm_pose(p: HandParams) -> str:
+    """The palm box's pos (and quat, when tilted) attributes: its top surface through
+    (palm_center_x, 0, palm_z_offset), turned by palm_tilt_deg about y there."""
+    palm_cx = p.palm_start_x + p.palm_length / 2
+    if not (p.palm_tilt_deg or p.palm_z_offset):  # the drawing's flat palm, written as it always was
+        return f'pos="{_fmt(palm_cx, 0, -p.palm_thickness / 2)}"'
+    half = math.radians(p.palm_tilt_deg) / 2
+    quat = np.array([math.cos(half), 0.0, math.sin(half), 0.0])
+    rotation = np.empty(9)
+    mujoco.mju_quat2Mat(rotation, quat)
+    pivot = np.array([p.palm_center_x, 0.0, p.palm_z_offset])
+    centre = pivot + rotation.reshape(3, 3) @ np.array([palm_cx - p.palm_center_x, 0.0, -p.palm_thickness / 2])
+    return f'pos="{_fmt(*centre)}" quat="{_fmt(*quat)}"'
+
+
 def hand_xml(p: HandParams | None = None) -> str:
     """The hand as a standalone MJCF document: a root body `hand` in the hand frame."""
     p = p or HandParams()
-    palm_cx = p.palm_start_x + p.palm_length / 2
-    knuckle_cx = p.palm_start_x + p.palm_length + p.knuckle_length / 2
+    knuckle_cx = p.palm_start_x + p.palm_length + p.knuckle_length / 2 + p.knuckle_x_offset
+    knuckle_z = -p.palm_thickness / 2 + p.knuckle_z_offset
     base_size = _fmt(p.base_length / 2, p.base_width / 2, (p.base_height + p.base_depth) / 2)
     base_c = (p.palm_start_x - p.base_length / 2, 0.0, (p.base_height - p.base_depth) / 2)
     fingers = "".join(_finger_xml(f, p) for f in p.fingers)
@@ -195,9 +213,9 @@ def hand_xml(p: HandParams | None = None) -> str:
   <worldbody>
     <body name="hand">
       <geom name="palm" type="box" size="{_fmt(p.palm_length / 2, p.palm_width / 2, p.palm_thickness / 2)}"
-            pos="{_fmt(palm_cx, 0, -p.palm_thickness / 2)}" mass="0.14" {HAND_CONTACT} rgba="0.3 0.3 0.32 1"/>
+            {_palm_pose(p)} mass="0.14" {HAND_CONTACT} rgba="0.3 0.3 0.32 1"/>
       <geom name="knuckles" type="box" size="{_fmt(p.knuckle_length / 2, p.palm_width / 2, p.palm_thickness / 2)}"
-            pos="{_fmt(knuckle_cx, 0, -p.palm_thickness / 2)}" mass="0.01" {HAND_CONTACT} rgba="0.3 0.3 0.32 1"/>
+            pos="{_fmt(knuckle_cx, 0, knuckle_z)}" mass="0.01" {HAND_CONTACT} rgba="0.3 0.3 0.32 1"/>
       <geom name="base" type="box" size="{base_size}"
             pos="{_fmt(base_c[0], base_c[1], base_c[2])}" mass="1.0" {HAND_CONTACT} rgba="0.15 0.15 0.17 1"/>
       {_thumb_xml(p)}

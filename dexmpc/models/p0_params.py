@@ -56,6 +56,15 @@ class HandParams:
     palm_start_x: float = 0.005  # x of the palm's wrist edge
     palm_center_x: float = 0.070  # the ball's optimal point (3.5 cm clear of the wrist base)
     knuckle_length: float = 0.014  # strip between the palm and the MCP joints
+    # Offsets a calibration may fit (docs/calibration.md); zero is the real hand's drawing. The palm
+    # surface turns about the hand's y axis through its point under the ball target (palm_center_x),
+    # + sloping down toward the fingers; it and the knuckle strip move by their offsets, the finger
+    # bases with the knuckles and the thumb base by its own. The hand frame and the ball target stay.
+    palm_tilt_deg: float = 0.0
+    palm_z_offset: float = 0.0
+    knuckle_x_offset: float = 0.0
+    knuckle_z_offset: float = 0.0
+    thumb_base_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
     # the wrist base (motor housing) behind the palm stands this high above the palm surface
     base_length: float = 0.10
     base_width: float = 0.090

@@ -15,6 +15,7 @@ import threading
 import time as wallclock
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -32,6 +33,15 @@ __all__ = ["CONTROL_HZ", "MAX_PLANT_DIVERGENCES", "ClosedLoop", "EpisodeResult",
 CONTROL_HZ = 30.0
 
 StepCallback = Callable[[Plant, float], None]  # called with the plant after each control period
+
+
+class StepRecorder(Protocol):
+    """What the loop feeds a run log (dexmpc.calibration.log.LogRecorder): each step's command with
+    its observation and estimate, and every re-pose of the plant."""
+
+    def record(self, time: float, ctrl: np.ndarray, obs: Observation, estimate: Estimate) -> None: ...
+
+    def restart(self) -> None: ...
 
 
 @dataclass
@@ -59,6 +69,7 @@ class ClosedLoop:
         nthread: int | None = None,
         plant: Plant | None = None,
         estimator: Estimator | None = None,
+        recorder: StepRecorder | None = None,
     ) -> None:
         self.task = task
         self.scene = task.scene
@@ -68,6 +79,7 @@ class ClosedLoop:
         self.rng = np.random.default_rng(seed + 1)
         self.plant = plant or SimPlant(self.scene, task.initial_ctrl(), scenario=task)
         self.estimator = estimator or FullStateEstimator(self.scene)
+        self.recorder = recorder
         self.log = EpisodeLog()
         self.steps: dict[str, list[float]] = _new_steps()
         self._planner_lock = threading.Lock()  # real-time mode: the planner thread shares the planner
@@ -95,6 +107,7 @@ class ClosedLoop:
 
     def _restart_plan(self) -> None:
         """The plant was re-posed: the estimate and the plan start over from the initial commands."""
+        self._restart_log()
         self.estimator.reset(self.plant.time)
         with self._planner_lock:
             self.planner.reset(self.task.initial_ctrl(), self.plant.time)
@@ -111,9 +124,14 @@ class ClosedLoop:
         if self.task.handles_drops and obs.sensordata is not None and self.task.is_dropped(obs.sensordata):
             self.log.drop_times.append(obs.time)
             self.plant.replace_ball()
+            self._restart_log()
             self.estimator.reset(self.plant.time)
             obs = self.plant.observe()
         return obs
+
+    def _restart_log(self) -> None:
+        if self.recorder is not None:
+            self.recorder.restart()
 
     def _after_step(self) -> str:
         verdict = self.plant.scenario_step()
@@ -121,11 +139,14 @@ class ClosedLoop:
             self._restart_plan()
         return verdict
 
-    def _send(self, now: float, plan_time: float, iterations: int, estimate: Estimate) -> None:
-        """The nominal's action at `now` to the plant and the estimator; the step's ages recorded."""
+    def _send(self, now: float, plan_time: float, iterations: int, obs: Observation, estimate: Estimate) -> None:
+        """The nominal's action at `now` to the plant and the estimator; the step's ages (and, with
+        a recorder, the step) recorded."""
         ctrl = self.planner.action(now)
         self.plant.apply(ctrl)
         self.estimator.apply(ctrl)
+        if self.recorder is not None:
+            self.recorder.record(now, ctrl, obs, estimate)
         self.steps["observation_age_s"].append(estimate.time - estimate.measured_at)
         self.steps["plan_age_s"].append(now - plan_time)
         self.steps["iterations"].append(float(iterations))
@@ -174,7 +195,7 @@ class ClosedLoop:
             breakdown = self._plan(estimate)
             plan_times.append(wallclock.perf_counter() - t0)
             self._record(obs, breakdown)
-            self._send(estimate.time, estimate.time, self.planner.config.iterations, estimate)
+            self._send(estimate.time, estimate.time, self.planner.config.iterations, obs, estimate)
             t_next = (k + 1) * period
             self._advance(t_next)
             if on_step is not None:
@@ -228,7 +249,7 @@ class ClosedLoop:
                 t_next = (k + 1) * period
                 with lock:
                     done = shared["iterations"]
-                    self._send(obs.time, shared["plan_time"], done - sent, estimate)
+                    self._send(obs.time, shared["plan_time"], done - sent, obs, estimate)
                 sent = done
                 self._record(obs, breakdowns[0])
                 self._advance(t_next)

@@ -31,7 +31,7 @@ from dexmpc.models.scene import Scene, SceneOptions, build_scene
 from dexmpc.planners.registry import planner_config
 from dexmpc.planners.sampling import SamplingConfig
 from dexmpc.plants.sim import SimPlant
-from dexmpc.plants.twin import build_plant
+from dexmpc.plants.twin import build_plant, perturb_model
 from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop
 from dexmpc.runtime.outputs import interrupts_held, to_jsonable
 from dexmpc.runtime.spec import DEFAULT_DURATION_S, RunSpec
@@ -166,7 +166,17 @@ def prepare(spec: RunSpec) -> _Prepared:
     if cost is None:
         default_cost = cls.defaults_for(**options)[0]
         cost = load_cost_config(spec.weights_path, default_cost) if spec.weights_path else default_cost
-    scene = build_scene(SceneOptions(hand=spec.model, model_path=spec.model_path, **cls.scene_overrides))  # type: ignore[arg-type]
+    calibration = spec.hand_params
+    scene = build_scene(
+        SceneOptions(
+            hand=spec.model,  # type: ignore[arg-type]
+            model_path=spec.model_path,
+            hand_params=calibration.hand if calibration is not None else None,
+            **cls.scene_overrides,
+        )
+    )
+    if calibration is not None and calibration.physics:
+        perturb_model(scene, calibration.physics)
     task = make_task(spec.task, scene, cost, **options)
     duration = spec.duration
     if duration is None:
@@ -194,6 +204,8 @@ def prepare(spec: RunSpec) -> _Prepared:
         "mode": "realtime" if spec.realtime else "lockstep",
         "plant": {**plant.describe(), "feedback": estimator.describe()},
     }
+    if calibration is not None:
+        config["hand_params"] = {"hand": calibration.hand, "physics": calibration.physics}
     return _Prepared(scene, task, planner_config, float(duration), config, plant, estimator)
 
 
@@ -265,8 +277,19 @@ def run_task(spec: RunSpec, *, on_progress: ProgressCallback | None = None) -> t
     Ctrl-C (or SIGTERM, see the CLI).
     """
     run = prepare(spec)
+    recorder = None
+    if spec.log_path is not None:
+        from dexmpc.calibration.log import LogRecorder  # deferred: calibration imports the runtime
+
+        recorder = LogRecorder(run.scene, spec.feedback, log_header(run))
     loop = ClosedLoop(
-        run.task, run.planner, seed=spec.seed, nthread=spec.nthread, plant=run.plant, estimator=run.estimator
+        run.task,
+        run.planner,
+        seed=spec.seed,
+        nthread=spec.nthread,
+        plant=run.plant,
+        estimator=run.estimator,
+        recorder=recorder,
     )
     media = _Media(spec, run.plant.model, run.plant.data)  # what is seen is the plant
     duration = run.duration
@@ -288,6 +311,8 @@ def run_task(spec: RunSpec, *, on_progress: ProgressCallback | None = None) -> t
         with interrupts_held():
             media.close()
             loop.close()
+            if recorder is not None:  # the part that ran, also when interrupted
+                recorder.save(spec.log_path)
 
     if episode is None:
         elapsed = loop.plant.time
@@ -307,6 +332,24 @@ def run_task(spec: RunSpec, *, on_progress: ProgressCallback | None = None) -> t
         result["steps"] = step_series(episode.steps)
     episode.log.frames = media.frames
     return to_jsonable(result), episode.log
+
+
+def log_header(run: _Prepared) -> dict:
+    """What a run log says of its run: the task, the scene options (our model's parameters
+    included), the plant and the feedback."""
+    opts = run.scene.options
+    scene = {**run.config["scene"], "ball_mass": float(opts.ball_mass), "arm": bool(opts.arm)}
+    header = {
+        "task": run.config["task"],
+        "task_options": run.config["task_options"],
+        "seed": run.config["seed"],
+        "scene": scene,
+        "plant": run.config["plant"],
+        "mode": run.config["mode"],
+    }
+    if "hand_params" in run.config:
+        header["hand_params"] = run.config["hand_params"]
+    return header
 
 
 def step_series(steps: dict[str, list[float]]) -> dict[str, list[float]]:

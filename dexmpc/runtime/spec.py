@@ -55,6 +55,9 @@ class RunSpec:
     video_size: (width, height) of rendered frames.
     video_fps: frames per second rendered (video and kept frames); a divisor of the 30 Hz control rate.
     record_from_s: render (video and kept frames) only from this simulated time on.
+    hand_params: our model's parameters to plan on (a HandCalibration, or the path of a
+      hand-parameter TOML, dexmpc/calibration/params.py; None: the P0 defaults); model "ours" only.
+    log_path: write the run log (dexmpc/calibration/log.py, an .npz) there.
     """
 
     task: str
@@ -79,6 +82,8 @@ class RunSpec:
     video_size: tuple[int, int] = (640, 480)
     video_fps: int = 30
     record_from_s: float = 0.0
+    hand_params: Any = None
+    log_path: Path | None = None
 
     def __post_init__(self) -> None:
         get_task_class(self.task)  # bad names fail before anything is built
@@ -100,6 +105,17 @@ class RunSpec:
         from dexmpc.media.video import VIDEO_SUFFIXES  # deferred: imageio, only when a spec is built
 
         check_output_path(self.video_path, "video", VIDEO_SUFFIXES)
+        from dexmpc.calibration.log import LOG_SUFFIXES  # deferred: calibration imports the runtime
+        from dexmpc.calibration.params import HandCalibration, load_hand_params
+
+        check_output_path(self.log_path, "log", LOG_SUFFIXES)
+        if self.log_path is not None:
+            object.__setattr__(self, "log_path", Path(self.log_path).expanduser())
+        if self.hand_params is not None:
+            if self.model != "ours":
+                raise ConfigError("--hand-params sets our model's parameters (not with --model official)")
+            if not isinstance(self.hand_params, HandCalibration):
+                object.__setattr__(self, "hand_params", load_hand_params(self.hand_params))
         if not isinstance(self.video_fps, int) or self.video_fps <= 0 or round(CONTROL_HZ) % self.video_fps:
             raise ConfigError(f"video fps must divide the {CONTROL_HZ:g} Hz control rate (got {self.video_fps})")
         # own copies: the caller's dicts and paths can change without changing this spec
