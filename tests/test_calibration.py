@@ -1,0 +1,186 @@
+"""Calibration from logs: the run log, the widened model, --hand-params and `dexmpc calibrate`."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from conftest import one_error_line
+
+from dexmpc.calibration.log import load_log
+from dexmpc.cli.main import main
+from dexmpc.models.p0_params import HandParams
+from dexmpc.models.scene import SceneOptions, build_scene
+
+LOG_SECONDS = 3.0
+
+
+def _run(*args: str) -> int:
+    return main(["run", "rolling", "--lockstep", "--nthread", "1", *args])
+
+
+@pytest.fixture(scope="module")
+def perturbed_log(tmp_path_factory):
+    """3 s of rolling on our model with half its friction, full feedback."""
+    path = tmp_path_factory.mktemp("logs") / "friction_half.npz"
+    perturb = ["--plant", "perturbed", "--perturb", "friction=0.5"]
+    assert _run("--duration", str(LOG_SECONDS), "--seed", "1", *perturb, "--log", str(path)) == 0
+    return path
+
+
+@pytest.fixture(scope="module")
+def joint_free_log(perturbed_log, tmp_path_factory):
+    """The perturbed log without its joint measurements (as a hand that measures none would log)."""
+    path = tmp_path_factory.mktemp("logs") / "no_joints.npz"
+    with np.load(perturbed_log) as npz:
+        data = {name: npz[name] for name in npz.files if name not in ("hand_qpos", "hand_qvel")}
+    header = json.loads(str(data.pop("header")))
+    header["fields"] = [f for f in header["fields"] if f not in ("hand_qpos", "hand_qvel")]
+    np.savez(path, header=np.array(json.dumps(header)), **data)
+    return path
+
+
+@pytest.fixture(scope="module")
+def friction_fit(perturbed_log, tmp_path_factory):
+    """`dexmpc calibrate` of the friction factor on the perturbed log: (exit code, parameters file)."""
+    out = tmp_path_factory.mktemp("fit") / "params.toml"
+    code = main(["calibrate", str(perturbed_log), "--params", "friction", "--trials", "10", "--out", str(out)])
+    return code, out
+
+
+def _calibrate(log, out, *extra: str) -> int:
+    return main(["calibrate", str(log), "--params", "friction", "--trials", "2", "--out", str(out), *extra])
+
+
+# --- the log ---------------------------------------------------------------------------------
+
+
+def test_a_short_run_log_loads_back_with_one_row_per_control_step(perturbed_log):
+    log = load_log(perturbed_log)
+    n = round(LOG_SECONDS * 30)
+    shapes = (log.time.shape, log.ctrl.shape, log.ball_pos.shape, log.hand_qpos.shape, log.hand_qvel.shape)
+    assert shapes == ((n,), (n, 11), (n, 3), (n, 11), (n, 11))
+
+
+def test_the_log_header_names_the_plant_and_the_measured_fields(perturbed_log):
+    header = load_log(perturbed_log).header
+    assert (header["plant"]["perturb"], set(header["fields"])) == (
+        {"friction": 0.5},
+        {"time", "ctrl", "ball_pos", "segment", "hand_qpos", "hand_qvel"},
+    )
+
+
+def test_a_markers_run_logs_the_trackers_ball(tmp_path):
+    path = tmp_path / "markers.npz"
+    assert _run("--duration", "0.5", "--feedback", "markers", "--log", str(path)) == 0
+    assert load_log(path).header["ball_observed_by"] == "tracker"
+
+
+def test_a_log_that_cannot_be_written_fails_before_the_run(tmp_path, capsys):
+    assert _run("--duration", "0.5", "--log", str(tmp_path / "missing" / "x.npz")) == 2
+    assert "cannot write log" in one_error_line(capsys.readouterr().err)
+
+
+# --- the widened model and --hand-params -----------------------------------------------------------
+
+
+def test_a_palm_tilt_turns_the_palm_geom():
+    flat = build_scene().model.geom("palm").quat.copy()
+    tilted = build_scene(SceneOptions(hand_params=replace(HandParams(), palm_tilt_deg=27.0))).model.geom("palm").quat
+    assert not np.allclose(flat, tilted)
+
+
+def test_a_knuckle_offset_moves_the_finger_bases():
+    def base(params):
+        return build_scene(SceneOptions(hand_params=params)).model.body("index_base").pos.copy()
+
+    moved = base(replace(HandParams(), knuckle_x_offset=0.01)) - base(HandParams())
+    assert np.allclose(moved, [0.01, 0.0, 0.0])
+
+
+def test_hand_params_at_their_defaults_give_bit_identical_metrics(tmp_path):
+    params = tmp_path / "defaults.toml"
+    params.write_text("[hand]\npalm_tilt_deg = 0.0\nknuckle_z_offset = 0.0\n[physics]\nfriction = 1.0\n")
+    plain, calibrated = tmp_path / "plain.json", tmp_path / "calibrated.json"
+    assert _run("--duration", "0.5", "--json", str(plain)) == 0
+    assert _run("--duration", "0.5", "--hand-params", str(params), "--json", str(calibrated)) == 0
+    assert json.loads(plain.read_text())["metrics"] == json.loads(calibrated.read_text())["metrics"]
+
+
+def test_an_unknown_hand_parameter_is_one_line(tmp_path, capsys):
+    params = tmp_path / "bad.toml"
+    params.write_text("[hand]\npalm_tilt = 3.0\n")
+    assert _run("--duration", "0.5", "--hand-params", str(params)) == 2
+    assert "unknown hand parameter 'palm_tilt'" in one_error_line(capsys.readouterr().err)
+
+
+# --- dexmpc calibrate ----------------------------------------------------------------------------
+
+
+def test_calibrating_recovers_the_friction_factor(friction_fit):
+    from dexmpc.calibration.params import load_hand_params
+
+    code, out = friction_fit
+    assert code == 0
+    assert load_hand_params(out).physics["friction"] == pytest.approx(0.5, abs=0.15)
+
+
+def test_calibrating_reduces_the_prediction_error(friction_fit):
+    import tomllib
+
+    fit = tomllib.loads(friction_fit[1].read_text())["fit"]
+    assert fit["fit_after_mm"] < 0.9 * fit["fit_before_mm"]
+
+
+def test_a_resumed_study_runs_only_the_remaining_trials(perturbed_log, tmp_path, capsys):
+    study = tmp_path / "study.db"
+    assert _calibrate(perturbed_log, tmp_path / "a.toml", "--study", str(study)) == 0
+    capsys.readouterr()
+    assert _calibrate(perturbed_log, tmp_path / "b.toml", "--study", str(study), "--trials", "3") == 0
+    assert capsys.readouterr().err.count("trial ") == 1
+
+
+def test_a_file_that_is_not_a_log_is_one_line_and_overwrites_nothing(tmp_path, capsys):
+    fake, out = tmp_path / "fake.npz", tmp_path / "params.toml"
+    fake.write_text("not a log")
+    out.write_text("kept")
+    assert _calibrate(fake, out) == 2
+    assert ("not a dexmpc run log" in one_error_line(capsys.readouterr().err), out.read_text()) == (True, "kept")
+
+
+def test_an_unknown_parameter_is_one_line(perturbed_log, tmp_path, capsys):
+    out = tmp_path / "params.toml"
+    assert main(["calibrate", str(perturbed_log), "--params", "palm_tilt", "--out", str(out)]) == 2
+    assert "unknown calibration parameter 'palm_tilt'" in one_error_line(capsys.readouterr().err)
+
+
+def test_a_parameter_the_log_cannot_identify_is_one_line(joint_free_log, tmp_path, capsys):
+    out = tmp_path / "params.toml"
+    assert main(["calibrate", str(joint_free_log), "--params", "kp", "--out", str(out)]) == 2
+    assert "cannot be fitted" in one_error_line(capsys.readouterr().err)
+
+
+@pytest.mark.parametrize("bounds", ["low = 1.0\nhigh = 1.0", "low = 2.0\nhigh = 0.5"], ids=["empty", "inverted"])
+def test_bounds_that_are_empty_or_inverted_are_one_line(perturbed_log, tmp_path, capsys, bounds):
+    table = tmp_path / "parameters.toml"
+    table.write_text(f'[friction]\ntarget = "physics"\n{bounds}\n')
+    assert _calibrate(perturbed_log, tmp_path / "params.toml", "--parameters", str(table)) == 2
+    assert "empty or inverted" in one_error_line(capsys.readouterr().err)
+
+
+def test_a_window_of_zero_is_one_line(perturbed_log, tmp_path, capsys):
+    assert _calibrate(perturbed_log, tmp_path / "params.toml", "--window", "0") == 2
+    assert "--window" in one_error_line(capsys.readouterr().err)
+
+
+def test_an_output_that_cannot_be_written_is_one_line(perturbed_log, tmp_path, capsys):
+    assert _calibrate(perturbed_log, tmp_path / "missing" / "params.toml") == 2
+    assert "cannot write parameters" in one_error_line(capsys.readouterr().err)
+
+
+def test_the_plot_is_written(perturbed_log, tmp_path):
+    plot = tmp_path / "fit.png"
+    assert _calibrate(perturbed_log, tmp_path / "params.toml", "--plot", str(plot)) == 0
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
