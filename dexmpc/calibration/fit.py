@@ -256,9 +256,9 @@ def fit(problem: Problem, settings: FitSettings, on_trial: Callable[[int, float]
         from dexmpc.tuning.search import _make_storage
 
         storage = _make_storage(optuna, settings.storage)
-    sampler = optuna.samplers.CmaEsSampler(x0=defaults, seed=settings.seed, warn_independent_sampling=False)
-    with warnings.catch_warnings():
+    with warnings.catch_warnings():  # x0 is deprecated in Optuna 5 but still starts CMA-ES at the model
         warnings.simplefilter("ignore")
+        sampler = optuna.samplers.CmaEsSampler(x0=defaults, seed=settings.seed, warn_independent_sampling=False)
         study = optuna.create_study(
             study_name=STUDY_NAME, storage=storage, sampler=sampler, direction="minimize", load_if_exists=True
         )
@@ -278,11 +278,14 @@ def fit(problem: Problem, settings: FitSettings, on_trial: Callable[[int, float]
             on_trial(trial.number, error)
         return error
 
-    done = sum(t.state == TrialState.COMPLETE for t in study.trials)
-    remaining = settings.trials - done
-    if remaining > 0:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        if any(t.state == TrialState.WAITING for t in study.trials):
+            # the model as it is, alone: parallel workers would both take the one queued trial
+            study.optimize(objective, n_trials=1, n_jobs=1, catch=())
+        done = sum(t.state == TrialState.COMPLETE for t in study.trials)
+        remaining = settings.trials - done
+        if remaining > 0:
             study.optimize(objective, n_trials=remaining, n_jobs=settings.workers, catch=())
     complete = [t for t in study.trials if t.state == TrialState.COMPLETE]
     if not complete:

@@ -33,7 +33,7 @@ from dexmpc.cli.argtypes import integer, seed
 from dexmpc.cost.weights import ConfigError
 from dexmpc.runtime.outputs import check_output_path
 
-PLOT_WINDOWS = 6  # predicted windows drawn on the plot
+PLOT_WINDOWS = 8  # predicted windows drawn on the plot
 
 
 def _names(text: str) -> list[str]:
@@ -143,7 +143,13 @@ def _plot(path: str, problem: Problem, params: list[Parameter], before: dict, af
     log: RunLog = windows.log
     predicted = {"before": problem.predictions(params, before), "after": problem.predictions(params, after)}
     index = problem.windows.index(windows)
-    picks = np.linspace(0, len(windows.starts) - 1, min(PLOT_WINDOWS, len(windows.starts))).astype(int)
+    # consecutive, non-overlapping windows from the log's middle: a few seconds one can read
+    picks: list[int] = []
+    for j in range(len(windows.starts) // 2, len(windows.starts)):
+        if len(picks) == PLOT_WINDOWS:
+            break
+        if not picks or windows.starts[j] >= windows.starts[picks[-1]] + windows.steps:
+            picks.append(j)
     drawn = []
     for j in picks:
         start = windows.starts[j]
@@ -156,7 +162,7 @@ def _plot(path: str, problem: Problem, params: list[Parameter], before: dict, af
     span = slice(max(0, first - 5), last + 5)
     try:
         plot_ball_predictions(
-            path, log.time[span], log.ball_pos[span], drawn, title=f"{log.path.name}: 0.25-s predictions"
+            path, log.time[span], log.ball_pos[span], drawn, title=f"{log.path.name}: {windows.steps}-step predictions"
         )
     except OSError as exc:
         raise ConfigError(f"cannot write plot {path}: {exc.strerror or exc}") from None
