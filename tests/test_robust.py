@@ -112,6 +112,24 @@ def test_a_thumb_height_offset_moves_the_thumbs_base(scene):
     assert model.body("thumb_base").pos[2] - scene.model.body("thumb_base").pos[2] == pytest.approx(0.008)
 
 
+def test_geometric_variations_match_our_models_own_parameters(scene):
+    """Varying the compiled model is the same as building it with the HandParams calibration fits."""
+    from dataclasses import replace
+
+    from dexmpc.models.p0_params import HandParams
+    from dexmpc.models.scene import SceneOptions, build_scene
+
+    model = copy.copy(scene.model)
+    vary_model(model, {"palm_height_mm": 2.0, "palm_tilt_deg": 20.0, "knuckle_height_mm": -10.0,
+                       "knuckle_offset_mm": 5.0, "thumb_height_mm": 3.0})
+    params = replace(HandParams(), palm_tilt_deg=20.0, palm_z_offset=0.002, knuckle_z_offset=-0.010,
+                     knuckle_x_offset=0.005, thumb_base_offset=(0.0, 0.0, 0.003))
+    built = build_scene(SceneOptions(hand_params=params)).model
+    np.testing.assert_allclose(model.geom_pos, built.geom_pos, atol=1e-6)  # the XML writes 6 digits
+    np.testing.assert_allclose(model.geom_quat, built.geom_quat, atol=1e-6)
+    np.testing.assert_allclose(model.body_pos, built.body_pos, atol=1e-6)
+
+
 def test_ranges_parse_from_text():
     assert parse_ranges("friction=0.6:1.4, delay_steps=0:2,kp=0.9") == {
         "friction": (0.6, 1.4),

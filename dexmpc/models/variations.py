@@ -179,7 +179,8 @@ def vary_model(model: mujoco.MjModel, values: Mapping[str, float], base: mujoco.
         base = copy.copy(model) if any(k.startswith("palm_") for k in values) else model
     ball = model.body("ball").id
     hand_dofs = np.flatnonzero(model.dof_bodyid != ball)
-    for name, value in values.items():
+    for name in [n for n in PARAMETERS if n in values]:  # one order (the table's), whatever the mapping's
+        value = values[name]
         if name == "friction":
             model.geom_friction[:, 0] *= value
         elif name == "ball_mass":
