@@ -4,6 +4,7 @@ that make one cost of a candidate's costs on the variants, and their bad input."
 from __future__ import annotations
 
 import copy
+import json
 import math
 
 import mujoco
@@ -284,3 +285,24 @@ def test_bad_robust_flags_exit_2_with_one_line(flags, words, capsys):
     code = main(["run", "rolling", "--duration", "0.1", *flags])
     err = one_error_line(capsys.readouterr().err)
     assert code == 2 and words in err
+
+
+def test_a_weights_files_variations_reach_the_run_json(tmp_path):
+    weights, out = tmp_path / "w.toml", tmp_path / "out.json"
+    weights.write_text('[planner]\nvariants = 2\nrisk = "cvar"\nvary = { palm_tilt_deg = [0, 20] }\n')
+    argv = ["run", "rolling", "--duration", "0.1", "--weights", str(weights), "--risk-alpha", "0.5", "--json", str(out)]
+    assert main(argv) == 0
+    planner = json.loads(out.read_text())["config"]["planner"]
+    assert (planner["variants"], planner["risk"], planner["risk_alpha"], planner["vary"]) == (
+        2, "cvar", 0.5, {"palm_tilt_deg": [0.0, 20.0]}
+    )
+
+
+def test_bench_planner_times_k_times_r_rollouts():
+    from dexmpc.runtime.bench import PlannerBench
+
+    bench = PlannerBench(horizon=4, nthread=1, warmup_s=0.0, robust={"variants": 3, "vary": {"kp": (0.8, 1.2)}})
+    try:
+        assert bench.measure(2, iterations=1).iterations == 1 and bench.base_config.variants == 3
+    finally:
+        bench.close()

@@ -44,7 +44,7 @@ PARAMETERS: dict[str, Parameter] = {
     ),
     "palm_height_mm": Parameter("offset", "the palm surface moved along the palm normal", (-20.0, 20.0)),
     "knuckle_height_mm": Parameter(
-        "offset", "the knuckle strip and the four fingers' bases moved along the palm normal", (-20.0, 20.0)
+        "offset", "the knuckle strip and the four fingers' bases moved along the palm normal", (-40.0, 40.0)
     ),
     "knuckle_offset_mm": Parameter(
         "offset", "the knuckle strip and the four fingers' bases moved toward the fingertips (+x)", (-20.0, 20.0)
