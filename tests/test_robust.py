@@ -306,3 +306,12 @@ def test_bench_planner_times_k_times_r_rollouts():
         assert bench.measure(2, iterations=1).iterations == 1 and bench.base_config.variants == 3
     finally:
         bench.close()
+
+
+def test_the_shipped_example_of_variations_is_a_valid_planner_table(repo_root, scene):
+    from dexmpc.runtime.episode import file_planner
+    from dexmpc.tasks.rolling import RollingTask
+
+    path = repo_root / "examples" / "robust" / "twin_geometry.toml"
+    config = file_planner(path, RollingTask.planner_defaults, scene.model)
+    assert config.variants == 4 and "knuckle_height_mm" in config.vary

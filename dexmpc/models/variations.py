@@ -47,7 +47,7 @@ PARAMETERS: dict[str, Parameter] = {
         "offset", "the knuckle strip and the four fingers' bases moved along the palm normal", (-40.0, 40.0)
     ),
     "knuckle_offset_mm": Parameter(
-        "offset", "the knuckle strip and the four fingers' bases moved toward the fingertips (+x)", (-20.0, 20.0)
+        "offset", "the knuckle strip and the four fingers' bases moved toward the fingertips (+x)", (-40.0, 40.0)
     ),
     "thumb_height_mm": Parameter("offset", "the thumb's base moved along the palm normal", (-20.0, 20.0)),
     "delay_steps": Parameter("steps", "commands reach the actuators this many physics steps late", (0, 5)),
