@@ -241,6 +241,7 @@ class SamplingPlanner(ABC):
         self.nominal = (times, self.update(candidates, costs))
         return PlanResult(costs=costs, best=best, best_sensordata=best_sensordata[best].copy())
 
+
 def _rollout_costs(cost: CostFn, states: np.ndarray, sensordata: np.ndarray) -> np.ndarray:
     """Each rollout's cost (N,), +inf where it diverged (non-finite cost or exploding state)."""
     costs = np.asarray(cost(sensordata), dtype=float)
