@@ -25,7 +25,8 @@ from dexmpc.cost.weights import ConfigError, read_toml
 from dexmpc.models.official import ModelLoadError
 from dexmpc.models.p0_params import HandParams
 from dexmpc.models.scene import Scene, SceneOptions, build_scene
-from dexmpc.plants.twin import PERTURB_RANGE, PERTURBATIONS, perturb_model
+from dexmpc.models.variations import PARAMETERS
+from dexmpc.plants.twin import PERTURBATIONS, perturb_model
 
 STUDY_NAME = "calibrate"
 FAILED_ERROR_MM = 1e6  # a candidate whose model does not compile or blows up
@@ -112,10 +113,9 @@ def load_parameters(path: str | Path | None = None) -> dict[str, Parameter]:
             log = bool(entry.get("log", False))
             if log and low <= 0:
                 raise ConfigError(f"parameter {name}: log bounds must be positive (got low = {low:g})")
-            if target == "physics" and not (PERTURB_RANGE[0] <= low and high <= PERTURB_RANGE[1]):
-                raise ConfigError(
-                    f"parameter {name}: factor bounds must lie in [{PERTURB_RANGE[0]:g}, {PERTURB_RANGE[1]:g}]"
-                )
+            limits = PARAMETERS[field].limits if target == "physics" else None
+            if limits is not None and not (limits[0] <= low and high <= limits[1]):
+                raise ConfigError(f"parameter {name}: factor bounds must lie in [{limits[0]:g}, {limits[1]:g}]")
             needs = entry.get("needs", [])
             if not isinstance(needs, list) or not all(isinstance(n, str) for n in needs):
                 raise ConfigError(f"parameter {name}: needs must be a list of log field names")

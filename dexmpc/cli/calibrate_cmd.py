@@ -29,7 +29,7 @@ from dexmpc.calibration.fit import (
 from dexmpc.calibration.log import RunLog, load_log
 from dexmpc.calibration.params import write_hand_params
 from dexmpc.cli import PROG
-from dexmpc.cli.argtypes import integer, seed
+from dexmpc.cli.argtypes import integer, interval, seed
 from dexmpc.cost.weights import ConfigError
 from dexmpc.runtime.outputs import check_output_path
 
@@ -41,16 +41,6 @@ def _names(text: str) -> list[str]:
     if not names:
         raise argparse.ArgumentTypeError("give parameter names, e.g. palm_tilt_deg,friction")
     return names
-
-
-def _window(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0 or value > 5.0:
-        raise argparse.ArgumentTypeError(f"the window must be more than 0 and at most 5 s (got {text!r})")
-    return value
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -67,7 +57,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     cal.add_argument("logs", metavar="LOG", nargs="+", help="run logs to fit (.npz from dexmpc run --log)")
     cal.add_argument("--out", metavar="PARAMS.toml", required=True, help="the fitted parameters (for --hand-params)")
     cal.add_argument("--holdout", metavar="LOG", nargs="+", default=[], help="logs only scored, not fitted")
-    cal.add_argument("--window", type=_window, default=0.25, help="prediction window in seconds (default: 0.25)")
+    cal.add_argument(
+        "--window",
+        type=interval(gt=0.0, le=5.0, what="window in seconds"),
+        default=0.25,
+        help="prediction window in seconds (default: 0.25)",
+    )
     cal.add_argument("--trials", type=integer(1, 100_000), default=60, help="CMA-ES trials in all (default: 60)")
     cal.add_argument("--workers", type=integer(1, 256), default=1, help="trials evaluated at once (default: 1)")
     cal.add_argument("--study", metavar="FILE.db", help="keep the study in this SQLite file (resumable)")

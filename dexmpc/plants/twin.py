@@ -29,12 +29,12 @@ PERTURBATIONS: dict[str, str] = {
     name: PARAMETERS[name].description
     for name in ("friction", "ball_mass", "kp", "damping", "armature", "frictionloss")
 }
-PERTURB_RANGE = (0.1, 10.0)  # a factor outside it is a typo, not a hand
 
 
 def parse_perturbation(text: str | Mapping[str, Any]) -> dict[str, float]:
     """``"friction=0.7,ball_mass=1.2"`` (or a mapping) -> {name: factor}; ConfigError (one line)
-    for an unknown name, a repeated one, or a factor that is not a number in PERTURB_RANGE."""
+    for an unknown name, a repeated one, or a factor that is not a number within its limits
+    (dexmpc/models/variations.py's PARAMETERS)."""
     if isinstance(text, Mapping):
         items = list(text.items())
     else:
@@ -48,10 +48,10 @@ def parse_perturbation(text: str | Mapping[str, Any]) -> dict[str, float]:
                 raise ConfigError(f"perturbation {part!r} is not NAME=FACTOR (e.g. friction=0.7)")
             items.append((name.strip(), value.strip()))
     factors: dict[str, float] = {}
-    low, high = PERTURB_RANGE
     for name, value in items:
         if name not in PERTURBATIONS:
             raise ConfigError(f"unknown perturbation {name!r}; choose from {', '.join(PERTURBATIONS)}")
+        low, high = PARAMETERS[name].limits
         if name in factors:
             raise ConfigError(f"perturbation {name!r} given twice")
         try:
