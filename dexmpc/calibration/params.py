@@ -20,7 +20,7 @@ from typing import Any
 from dexmpc.cost.weights import ConfigError, read_toml
 from dexmpc.models.p0_params import HandParams
 from dexmpc.plants.twin import parse_perturbation
-from dexmpc.runtime.outputs import write_text_atomic
+from dexmpc.runtime.outputs import toml_value, write_text_atomic
 
 TABLES = ("hand", "physics", "fit")
 
@@ -87,21 +87,13 @@ def load_hand_params(path: str | Path) -> HandCalibration:
     return HandCalibration(hand, physics)
 
 
-def _toml_value(value: Any) -> str:
-    if isinstance(value, tuple | list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    return repr(float(value)) if isinstance(value, float) else str(value)
-
-
 def hand_params_toml(hand: dict[str, Any], physics: dict[str, float], fit: dict[str, Any] | None = None) -> str:
     """The file's text for `hand` overrides, `physics` factors and an informative `fit` table."""
     lines = ["# dexmpc hand parameters (dexmpc run --hand-params FILE); see docs/calibration.md", "", "[hand]"]
-    lines += [f"{key} = {_toml_value(value)}" for key, value in hand.items()]
-    lines += ["", "[physics]"] + [f"{key} = {_toml_value(value)}" for key, value in physics.items()]
+    lines += [f"{key} = {toml_value(value)}" for key, value in hand.items()]
+    lines += ["", "[physics]"] + [f"{key} = {toml_value(value)}" for key, value in physics.items()]
     if fit:
-        lines += ["", "[fit]"] + [f"{key} = {_toml_value(value)}" for key, value in fit.items()]
+        lines += ["", "[fit]"] + [f"{key} = {toml_value(value)}" for key, value in fit.items()]
     return "\n".join(lines) + "\n"
 
 

@@ -70,6 +70,18 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
     return path
 
 
+def toml_value(value: Any, *, floats: bool = False) -> str:
+    """`value` (a number, a string, or a list or tuple of them) as a TOML value; `floats`: every
+    number written as a float (weights are floats even when given as 100)."""
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(toml_value(v, floats=floats) for v in value) + "]"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if floats or isinstance(value, float):
+        return repr(float(value))
+    return str(value)
+
+
 def save_figure_atomic(fig: Any, path: str | Path) -> Path:
     """A matplotlib figure saved to `path` atomically, in the format its suffix names (.png);
     OSError propagates."""

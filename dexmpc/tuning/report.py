@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from dexmpc.cost.weights import TERM_NAMES, ConfigError
-from dexmpc.runtime.outputs import save_figure_atomic, write_text_atomic
+from dexmpc.runtime.outputs import save_figure_atomic, toml_value, write_text_atomic
 from dexmpc.tuning.score import ScoreFormula
 from dexmpc.tuning.space import SearchSpace
 from dexmpc.tuning.trials import finished_trials
@@ -81,12 +81,6 @@ def write_markdown(path: Path, rows: list[dict], columns: list[str], header: lis
     write_text_atomic(path, "\n".join(lines) + "\n")
 
 
-def _toml_value(value: object) -> str:
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    return repr(float(value))  # type: ignore[arg-type]
-
-
 def write_best_weights(path: Path, trial: Any, settings: Any, formula: ScoreFormula) -> None:
     weights = trial.user_attrs.get("weights") or {}
     metrics = trial.user_attrs.get("metrics") or {}
@@ -101,7 +95,7 @@ def write_best_weights(path: Path, trial: Any, settings: Any, formula: ScoreForm
     ]
     for name in TERM_NAMES:
         if name in weights:
-            lines.append(f"{name} = {_toml_value(weights[name])}")
+            lines.append(f"{name} = {toml_value(weights[name], floats=True)}")
     write_text_atomic(path, "\n".join(lines) + "\n")
 
 

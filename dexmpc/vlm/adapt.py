@@ -52,6 +52,7 @@ from dexmpc.cost.weights import ConfigError, CostConfig
 from dexmpc.models.scene import SceneOptions
 from dexmpc.planners.sampling import SamplingConfig
 from dexmpc.runtime.episode import run_task, to_jsonable
+from dexmpc.runtime.outputs import toml_value
 from dexmpc.runtime.spec import SEED_LIMIT, RunSpec
 from dexmpc.tasks.registry import get_task_class
 from dexmpc.tuning.score import score_formula, task_score
@@ -215,8 +216,7 @@ def _read_json(path: Path) -> Any:
 def weights_toml(weights: dict, header: str) -> str:
     lines = [f"# {line}" for line in header.splitlines()] + ["[weights]"]
     for name, value in weights.items():
-        text = "[" + ", ".join(repr(float(v)) for v in value) + "]" if isinstance(value, list) else repr(float(value))
-        lines.append(f"{name} = {text}")
+        lines.append(f"{name} = {toml_value(value, floats=True)}")
     return "\n".join(lines) + "\n"
 
 
