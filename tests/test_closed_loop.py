@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from dexmpc.models.scene import SceneOptions, build_scene
+from dexmpc.planners.registry import planner_config
 from dexmpc.runtime.closed_loop import ClosedLoop
 from dexmpc.tasks.base import HOLD_POSE, TaskError
 from dexmpc.tasks.rolling import RollingTask, parse_axis
@@ -204,3 +205,38 @@ def test_a_bad_lookahead_is_refused(value):
 
     with pytest.raises(ValueError, match="lookahead must be 'auto' or seconds"):
         check_lookahead(value)
+
+
+def test_a_replaced_planner_with_the_same_spline_keeps_the_plan_in_flight(scene):
+    task = RollingTask(scene)
+    loop = ClosedLoop(task, task.planner_defaults, nthread=1)
+    try:
+        loop.run_lockstep(0.2)
+        plan = loop.planner.nominal
+        loop.replace_planner(planner_config({"name": "mppi", "num_samples": 16}, task.planner_defaults))
+        assert loop.planner.config.name == "mppi" and loop.planner.nominal is plan
+    finally:
+        loop.close()
+
+
+def test_a_replaced_planner_with_other_knots_holds_the_action_being_sent(scene):
+    task = RollingTask(scene)
+    loop = ClosedLoop(task, task.planner_defaults, nthread=1)
+    try:
+        loop.run_lockstep(0.2)
+        now = loop.plant.time
+        sent = loop.planner.action(now)
+        loop.replace_planner(planner_config({"num_knots": 3}, task.planner_defaults))
+        np.testing.assert_allclose(loop.planner.knots, np.tile(sent, (3, 1)))
+    finally:
+        loop.close()
+
+
+def test_a_scenario_action_on_a_task_without_it_is_refused(scene):
+    task = RollingTask(scene)
+    loop = ClosedLoop(task, task.planner_defaults, nthread=1)
+    try:
+        with pytest.raises(TaskError, match="no scenario action 'throw'"):
+            loop.scenario_action("throw")
+    finally:
+        loop.close()

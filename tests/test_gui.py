@@ -15,6 +15,8 @@ pytest.importorskip("viser")
 from dexmpc.cli.main import main
 from dexmpc.cost.weights import ConfigError, load_cost_config
 from dexmpc.gui.app import GuiSession
+from dexmpc.gui.controls import weight_value
+from dexmpc.runtime.episode import prepare
 from dexmpc.runtime.spec import RunSpec
 from dexmpc.tasks.registry import get_task_class
 
@@ -80,7 +82,41 @@ def test_the_refused_value_is_put_back_in_the_field(session):
 
 def test_sigma_reaches_the_planner(session):
     session.planner_handles["sigma"]["number"].value = 0.2
-    assert session.loop.planner.config.sigma == 0.2
+    assert _wait_for(lambda: session.loop.planner.config.sigma == 0.2)
+
+
+def test_a_planner_parameter_reaches_the_planner(session):
+    session.planner_handles["num_samples"]["number"].value = 12
+    assert _wait_for(lambda: session.loop.planner.config.num_samples == 12)
+
+
+def test_a_planner_value_the_config_refuses_is_put_back(session):
+    session.planner_handles["horizon"]["number"].value = 5000
+    assert session.planner_handles["horizon"]["number"].value == session.planner_settings.horizon
+
+
+def test_the_plots_show_the_cost_terms_over_time_and_over_the_horizon(session):
+    assert _wait_for(lambda: len(session.plots.cost.data[0]) > 10 and len(session.plots.horizon.data[0]) > 0)
+    assert len(session.plots.horizon.data[0]) == session.loop.planner.config.horizon
+
+
+def test_a_step_while_paused_advances_one_control_period(session):
+    session.toggle_pause()
+    try:
+        time.sleep(0.2)  # a step under way finishes
+        held = len(session.loop.log.times)
+        session.step()
+        assert _wait_for(lambda: len(session.loop.log.times) > held)
+        time.sleep(0.2)
+        assert len(session.loop.log.times) == held + 1
+    finally:
+        session.toggle_pause()
+
+
+def test_saved_planner_settings_load_with_the_weights(session, tmp_path):
+    session.planner_handles["num_samples"]["number"].value = 14
+    path = session.save_weights(tmp_path / "w.toml")
+    assert prepare(RunSpec("rolling", weights_path=path, realtime=True)).planner.num_samples == 14
 
 
 def test_saved_weights_load_with_the_new_value(session, tmp_path):
@@ -111,6 +147,44 @@ def test_reset_starts_the_episode_over(session):
     assert _wait_for(lambda: session.loop.plant.time > 1.0)
     session.request_reset()
     assert _wait_for(lambda: session.loop.plant.time < 0.5)
+
+
+@pytest.fixture
+def fresh():
+    gui = GuiSession(RunSpec("rolling", seed=0, realtime=True, nthread=1), port=_free_port()).start()
+    yield gui
+    gui.close()
+
+
+def test_another_planner_brings_its_own_parameters(fresh):
+    fresh.select_planner("mppi")
+    assert _wait_for(lambda: fresh.loop.planner.config.name == "mppi" and "temperature" in fresh.planner_handles)
+
+
+def test_another_task_brings_its_own_weight_controls(fresh):
+    fresh.select_task("catching")
+    assert _wait_for(lambda: fresh.message == "loaded catching")
+    catching = get_task_class("catching").defaults_for()[0]
+    shown = {name: handles["number"].value for name, handles in fresh.weight_handles.items()}
+    assert shown == {c.name: weight_value(catching, c) for c in fresh.weights}
+
+
+def test_catching_gets_a_throw_button(fresh):
+    fresh.select_task("catching")
+    assert _wait_for(lambda: fresh.message == "loaded catching")
+    assert [b.label for b in fresh._run_handles if hasattr(b, "on_click")] == ["Throw"]
+
+
+def test_the_axis_option_switches_the_rolling_axis(fresh):
+    fresh.select_task_option("axis", "+x")
+    assert _wait_for(lambda: getattr(fresh.task, "axis_name", None) == "+x")
+
+
+def test_a_throw_on_a_task_without_throws_is_refused_and_the_loop_runs_on(fresh):
+    fresh.request_scenario_action("throw")
+    assert _wait_for(lambda: fresh.message.startswith("refused: rolling has no scenario action"))
+    t = fresh.loop.plant.time
+    assert _wait_for(lambda: fresh.loop.plant.time > t + 0.1)
 
 
 def test_a_port_in_use_is_one_line_and_exit_2(capsys):

@@ -86,7 +86,7 @@ def test_the_canvas_draws_the_scene(browser) -> None:
 def test_the_view_changes_as_the_plant_moves(browser, session) -> None:
     _wait_for(lambda: _drawn(browser), "the hand drawn on the canvas")
     before = _canvas(browser)
-    session.requests.replace_ball = True  # the ball goes back to the palm (and the hand moves on)
+    session.request_replace_ball()  # the ball goes back to the palm (and the hand moves on)
     _wait_for(lambda: np.abs(_canvas(browser) - before).mean() > 0.5, "the view to change")
 
 

@@ -240,6 +240,20 @@ def test_throws_are_seeded(scene):
     np.testing.assert_array_equal(a.position, b.position)
 
 
+def test_a_throw_asked_for_launches_a_new_ball_without_scoring_the_one_in_flight(scene):
+    task = CatchingTask(scene, throws=3)
+    data = mujoco.MjData(scene.model)
+    task.on_reset(scene, data, np.random.default_rng(0))
+    first = data.qvel[scene.ball_qvel][:3].copy()
+    verdict = task.scenario_action("throw", scene, data, np.random.default_rng(1))
+    assert (verdict, task.results) == ("reset", []) and not np.allclose(data.qvel[scene.ball_qvel][:3], first)
+
+
+def test_a_scenario_action_a_task_lacks_is_one_line(scene):
+    with pytest.raises(TaskError, match="rolling has no scenario action 'throw' \\(it has: none\\)"):
+        RollingTask(scene).scenario_action("throw", scene, mujoco.MjData(scene.model), np.random.default_rng(0))
+
+
 def test_wilson_interval_by_hand():
     # 24/36, z = 1.96: p = 2/3, z^2 = 3.8416, denom = 1 + 3.8416/36 = 1.106711;
     # centre = (0.666667 + 3.8416/72) / denom = 0.720022 / 1.106711 = 0.650596;

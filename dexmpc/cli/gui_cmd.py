@@ -11,7 +11,8 @@ import argparse
 import sys
 
 from dexmpc.cli import EXIT_FAILED, EXIT_INTERRUPTED, PROG
-from dexmpc.cli.argtypes import integer, seed
+from dexmpc.cli.argtypes import integer, lookahead, seed
+from dexmpc.cli.plant_args import add_plant_arguments, plant_options
 from dexmpc.cost.weights import ConfigError
 from dexmpc.runtime.spec import RunSpec
 from dexmpc.tasks.registry import task_names
@@ -36,6 +37,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     gui.add_argument("--seed", type=seed, default=0, help="random seed (default: 0)")
     gui.add_argument("--weights", metavar="FILE", help="weights TOML merged over the task's defaults")
     gui.add_argument("--nthread", type=integer(1), help="rollout threads (default: CPU count)")
+    gui.add_argument(
+        "--lookahead", type=lookahead, metavar="auto|S",
+        help="plan from the estimate predicted ahead by S seconds with the plan in flight, or auto",
+    )  # fmt: skip
+    add_plant_arguments(gui)
     gui.set_defaults(func=run)
     return gui
 
@@ -46,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     except ImportError as exc:  # viser missing: the gui extra
         raise ConfigError(f"the GUI needs viser: pip install 'dexmpc[gui]' ({exc})") from None
     spec = RunSpec(args.task, axis=args.axis, seed=args.seed, weights_path=args.weights, realtime=True,
-                   nthread=args.nthread)  # fmt: skip
+                   nthread=args.nthread, lookahead=args.lookahead, **plant_options(args))  # fmt: skip
     session = GuiSession(spec, host=args.host, port=args.port).start()
     print(f"{PROG}: serving {args.task} on {session.url} (Ctrl-C to stop)", file=sys.stderr)
     try:

@@ -64,7 +64,7 @@ from dexmpc.cli.robust_args import add_robust_arguments, robust_settings
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.official import ModelLoadError
 from dexmpc.planners.registry import config_type, owners, parameter_field, planner_names
-from dexmpc.runtime.bench import bench_planner
+from dexmpc.runtime.bench import bench_planner, machine_info
 from dexmpc.runtime.bench_tracker import bench_tracker
 from dexmpc.runtime.closed_loop import PlantDiverged
 from dexmpc.runtime.episode import EpisodeInterrupted, run_task
@@ -314,6 +314,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tracker.add_argument("--json", metavar="PATH", help="write the results as JSON")
     tracker.set_defaults(func=_cmd_bench_tracker)
+    gui = benches.add_parser(
+        "gui",
+        help="the browser GUI: the planner's rate kept, the page's update rate, a weight's latency",
+        description=(
+            "Run the task in real time without the GUI, then with it and a websocket client (a browser's "
+            "part, in its own process) that types a weight every 0.5 s: the planner's iterations per second "
+            "kept, the 3D view's update rate and how soon each typed weight is used by the planner."
+        ),
+        allow_abbrev=False,
+    )
+    gui.add_argument("--task", choices=task_names(), default="rolling", help="the task (default: rolling)")
+    gui.add_argument("--duration", type=duration_seconds, default=20.0, help="seconds of each run (default: 20)")
+    gui.add_argument("--nthread", type=integer(1), help="rollout threads (default: CPU count)")
+    gui.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    gui.set_defaults(func=_cmd_bench_gui)
     search_cmd.add_parser(commands)
     adapt_cmd.add_parser(commands)
     eval_cmd.add_parser(commands)
@@ -540,6 +555,27 @@ def _cmd_bench_planner(args: argparse.Namespace) -> int:
             on_progress=status,
         )
     _print_bench(result, Console())
+    if args.json:
+        write_json(args.json, result)
+    return 0
+
+
+def _cmd_bench_gui(args: argparse.Namespace) -> int:
+    check_output_path(args.json, "JSON")
+    try:
+        from dexmpc.gui.bench import bench_gui
+    except ImportError as exc:  # viser missing: the gui extra
+        raise ConfigError(f"the GUI needs viser: pip install 'dexmpc[gui]' ({exc})") from None
+    with _status(Console(stderr=True), "benchmarking the GUI") as status:
+        result = {"machine": machine_info(args.nthread or os.cpu_count() or 1),
+                  **bench_gui(args.task, args.duration, args.nthread, on_progress=status)}  # fmt: skip
+    table = Table(title=f"GUI, {args.task} in real time, {args.duration:g} s", show_header=False)
+    table.add_column("measure")
+    table.add_column("value", justify="right")
+    for key, value in result.items():
+        if key != "machine":
+            table.add_row(key, _fmt(value))
+    Console().print(table)
     if args.json:
         write_json(args.json, result)
     return 0

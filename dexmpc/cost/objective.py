@@ -6,6 +6,8 @@ so J scales with T and weights tuned at one T carry over only roughly to another
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from dexmpc.cost.norms import NORMS, signed_quadratic
@@ -31,6 +33,7 @@ class Objective:
     def __init__(self, scene: Scene, cost: CostConfig, targets: Targets) -> None:
         self.scene = scene
         self.targets = targets
+        self._evaluated: tuple[object, float] = (None, 0.0)  # the set last evaluated, since when
         self.set_cost(cost)
 
     def set_cost(self, cost: CostConfig) -> None:
@@ -46,13 +49,22 @@ class Objective:
     def cost(self) -> CostConfig:
         return self._terms[0]
 
+    def in_use_since(self, cost: CostConfig) -> float | None:
+        """perf_counter() when `cost` (a set given to set_cost) was first evaluated; None if the
+        set evaluated last is another."""
+        terms, since = self._evaluated
+        return since if terms is not None and terms[0] is cost else None
+
     @property
     def norms(self) -> dict[str, NormChoice]:
         return self._terms[1]
 
     def term_costs(self, sensordata: np.ndarray) -> dict[str, np.ndarray]:
         """Per-term running cost, each shaped like sensordata without its last axis."""
-        _cost, norms, weights = self._terms  # one read: a concurrent set_cost applies from the next call
+        terms = self._terms  # one read: a concurrent set_cost applies from the next call
+        _cost, norms, weights = terms
+        if terms is not self._evaluated[0]:  # when a new set was first used (the GUI's latency bench)
+            self._evaluated = (terms, time.perf_counter())
         res = residuals(self.scene, sensordata, self.targets)
         shape = sensordata.shape[:-1]
         out: dict[str, np.ndarray] = {}

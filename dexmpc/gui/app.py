@@ -1,20 +1,23 @@
 """`dexmpc gui`: a task's closed loop in real time with a viser page to watch and steer it.
 
 Three threads: the control loop (ClosedLoop.run_realtime, with its planner thread), viser's
-server, and the view thread, which draws the plant's latest body poses at up to VIEW_HZ and
-refreshes the readouts. The control loop only copies the poses at each step and acts on requests
-(reset, re-place the ball, pause) between steps; weights reach the planner through
-Task.set_cost, which the objective applies from the planner's next iteration.
+server, and the view thread, which draws the plant's latest geom poses at up to VIEW_HZ and
+refreshes the readouts and plots. The control loop only copies the poses and a plot sample at each
+step; what the page asks of the loop (reset, re-place or throw the ball, a new planner, another
+task) is queued and done by the control loop's thread between steps. Weights reach the planner
+through Task.set_cost, which the objective applies from the planner's next cost evaluation.
 """
 
 from __future__ import annotations
 
 import errno
 import math
+import queue
 import socket
 import threading
 import time as wallclock
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import mujoco
@@ -22,25 +25,41 @@ import numpy as np
 
 from dexmpc.cost.weights import TERM_NAMES, ConfigError, CostConfig
 from dexmpc.gui.controls import Control, planner_controls, weight_controls, weight_value, with_weight
-from dexmpc.gui.scene_view import add_geoms, body_poses
+from dexmpc.gui.plots import LivePlots
+from dexmpc.gui.scene_view import SceneView, geom_poses
+from dexmpc.planners.registry import PlannerError, planner_config, planner_names
+from dexmpc.planners.sampling import SamplingConfig
+from dexmpc.plants.base import ScenarioUnavailable
 from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop
 from dexmpc.runtime.episode import prepare
 from dexmpc.runtime.outputs import toml_value, write_text_atomic
 from dexmpc.runtime.spec import RunSpec
-from dexmpc.tasks.base import EpisodeLog
+from dexmpc.tasks.base import EpisodeLog, TaskError
+from dexmpc.tasks.registry import get_task_class, task_names
+from dexmpc.text import one_line
 
 VIEW_HZ = 30.0  # the 3D view's update rate, at most
-READOUT_EVERY = 6  # view updates per readout refresh (5 Hz)
+READOUT_EVERY = 6  # view updates per readout and plot refresh (5 Hz)
 METRICS_EVERY_S = 1.0  # the task's metrics so far, recomputed this often
 SLIDER_STEPS = 1000  # slider resolution over its range
+RTF_WINDOW = 30  # control steps the real-time factor is measured over (1 s)
+HOLD_POLL_S = 0.02  # a paused loop looks for a step or a request this often
 
 
 class _Restart(Exception):
-    """Raised in the step callback: run_realtime ends and starts over (reset)."""
+    """Raised in the control loop's thread: run_realtime ends and starts a new episode."""
 
 
 class _Stop(Exception):
-    """Raised in the step callback: the GUI is closing."""
+    """Raised in the control loop's thread: the GUI is closing."""
+
+
+class _Switch(Exception):
+    """Raised in the control loop's thread: run_realtime ends and the session loads `spec`."""
+
+    def __init__(self, spec: RunSpec) -> None:
+        super().__init__(spec.task)
+        self.spec = spec
 
 
 def check_bindable(host: str, port: int) -> None:
@@ -60,38 +79,18 @@ def check_bindable(host: str, port: int) -> None:
             raise ConfigError(f"cannot serve on {host}:{port}: {exc.strerror or exc}") from None
 
 
-@dataclass
-class _Requests:
-    """What the GUI asks of the control loop, done by it between steps."""
-
-    reset: bool = False
-    replace_ball: bool = False
-    stop: bool = False
-    resume: threading.Event = field(default_factory=threading.Event)
-
-    def __post_init__(self) -> None:
-        self.resume.set()  # running, not paused
-
-
 class GuiSession:
     """The loop, the server and their controls. `start()` returns once the page is served."""
 
     def __init__(self, spec: RunSpec, host: str = "127.0.0.1", port: int = 8080) -> None:
         check_bindable(host, port)
-        self.spec = spec
-        self.run = prepare(spec)
-        self.task = self.run.task
-        self.loop = ClosedLoop(
-            self.task, self.run.planner, seed=spec.seed, nthread=spec.nthread, plant=self.run.plant,
-            estimator=self.run.estimator, lookahead=spec.lookahead,
-        )  # fmt: skip
-        self.requests = _Requests()
-        self.weights = weight_controls(spec.task, self.task.cost)
-        self.planner_params = planner_controls()
-        self._cost_lock = threading.Lock()  # GUI callbacks may run concurrently
-        self._poses = body_poses(self.run.plant.data)
-        self._site = self._hand_site(self.run.plant.data)
-        self._poses_lock = threading.Lock()
+        self._load_run(spec)  # bad settings fail here, before a server starts
+        self._actions: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
+        self._running = threading.Event()  # set: running; clear: paused
+        self._running.set()
+        self._step_once = threading.Event()
+        self._stop = False
+        self._view_lock = threading.Lock()  # the view and the loop it shows, swapped as one on a switch
         self.view_updates = 0  # the 3D view's updates so far (benchmarks read it)
         self.error: BaseException | None = None
         self.message = ""
@@ -103,8 +102,8 @@ class GuiSession:
             self.server.stop()
             raise ConfigError(f"--port {port}: already in use on {host}; choose another")
         self.host, self.port = host, port
-        self._build_scene()
-        self._build_controls()
+        self._build_fixed()
+        self._build_for_run()
         self._threads = [
             threading.Thread(target=self._control, name="dexmpc-gui-control", daemon=True),
             threading.Thread(target=self._view, name="dexmpc-gui-view", daemon=True),
@@ -114,95 +113,203 @@ class GuiSession:
     def url(self) -> str:
         return f"http://{self.host}:{self.port}/"
 
-    # --- the control loop's side ------------------------------------------------------------
-
     def start(self) -> GuiSession:
         for thread in self._threads:
             thread.start()
         return self
 
+    # --- the run: built from a spec, swapped on a switch ------------------------------------
+
+    def _load_run(self, spec: RunSpec) -> None:
+        run = prepare(spec)
+        loop = ClosedLoop(
+            run.task, run.planner, seed=spec.seed, nthread=spec.nthread, plant=run.plant,
+            estimator=run.estimator, lookahead=spec.lookahead,
+        )  # fmt: skip
+        self.spec, self.run, self.task, self.loop = spec, run, run.task, loop
+        self._pending_planner: SamplingConfig | None = None
+        self._latest = (geom_poses(run.plant.data), self._hand_site(run.plant.data))  # swapped whole
+        self._clock: list[tuple[float, float]] = []  # (plant time, wall time) of the recent steps
+
     def _hand_site(self, data: mujoco.MjData) -> np.ndarray:
-        site = self.run.scene.model.site("ball_target").id
+        site = self.run.plant.model.site("ball_target").id
         return np.concatenate([data.site_xpos[site], data.site_xmat[site]])
 
-    def _on_step(self, plant: object, _now: float) -> None:
-        poses, site = body_poses(plant.data), self._hand_site(plant.data)
-        with self._poses_lock:
-            self._poses, self._site = poses, site
-        if self.requests.stop:
+    # --- the control loop's side ------------------------------------------------------------
+
+    def _on_step(self, plant: object, now: float) -> None:
+        self._latest = (geom_poses(plant.data), self._hand_site(plant.data))
+        loop = self.loop
+        self._clock = [*self._clock[-RTF_WINDOW:], (now, wallclock.perf_counter())]
+        terms = loop.log.term_costs[-1] if loop.log.term_costs else {}
+        plan_s = loop.plan_times[-1] if loop.plan_times else 0.0
+        iterations = loop.steps["iterations"][-1] if loop.steps["iterations"] else 0.0
+        self.plots.add(now, terms, plan_s, iterations)
+        self._do_requests()
+
+    def _do_requests(self) -> None:
+        """What the page asked for, in the order asked; in the control loop's thread."""
+        if self._stop:
             raise _Stop
-        if self.requests.reset:
-            self.requests.reset = False
-            raise _Restart
-        if self.requests.replace_ball:
-            self.requests.replace_ball = False
-            self.loop.replace_ball()
+        while True:
+            try:
+                action = self._actions.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                action()
+            except (ConfigError, TaskError, PlannerError, ScenarioUnavailable, ValueError) as exc:
+                self._say(f"refused: {one_line(exc)}")
 
     def _hold(self) -> float:
-        if self.requests.resume.is_set():
+        """Paused: wait (doing requests) until resumed or asked for one step; the seconds held."""
+        if self._running.is_set():
             return 0.0
         t0 = wallclock.perf_counter()
-        while not self.requests.resume.wait(0.1) and not self.requests.stop:
-            pass
+        while not self._running.is_set() and not self._step_once.is_set():
+            self._do_requests()
+            wallclock.sleep(HOLD_POLL_S)
+        self._step_once.clear()
+        self._clock = []  # the pause is no time the plant fell behind
         return wallclock.perf_counter() - t0
 
     def _control(self) -> None:
         try:
-            while not self.requests.stop:
+            while not self._stop:
                 try:
+                    self.plots.clear()
                     self.loop.run_realtime(math.inf, on_step=self._on_step, hold=self._hold)
                 except _Restart:
                     continue
+                except _Switch as switch:
+                    self._switch(switch.spec)
                 except _Stop:
                     break
         except BaseException as exc:  # reported by wait() and on the page
             self.error = exc
+            self._say(f"stopped: {one_line(exc)}")
         finally:
             self._stopped.set()
 
-    # --- the page ---------------------------------------------------------------------------
+    def _switch(self, spec: RunSpec) -> None:
+        """Load `spec` (another task, axis or plant setting); on bad settings keep the run there was."""
+        old = self.loop
+        with self._view_lock:
+            try:
+                self._load_run(spec)
+            except (ConfigError, TaskError, PlannerError, ValueError) as exc:
+                self._say(f"refused: {one_line(exc)}")
+                self._task_choice.value = self.spec.task
+                return
+            self._remove_run_controls()
+            self.scene_view.remove()
+            self._build_for_run()
+            self._planner_choice.value = self.loop.planner.config.name
+        old.close()
+        self._say(f"loaded {self._run_name()}")
 
-    def _build_scene(self) -> None:
-        scene = self.server.scene
-        # the camera starts on the hand: 25 cm from the ball's resting point, from the side and above
+    def _run_name(self) -> str:
+        axis = getattr(self.task, "axis_name", None)
+        return self.spec.task + (f" {axis}" if axis else "")
+
+    # --- the page: what stays, what each run builds ---------------------------------------
+
+    def _build_fixed(self) -> None:
+        gui = self.server.gui
+        with gui.add_folder("Run"):
+            self._task_choice = gui.add_dropdown("task", task_names(), initial_value=self.spec.task)
+            self._task_choice.on_update(lambda _: self.select_task(self._task_choice.value))
+            self._option_box = gui.add_folder("task options")
+            planner = self.loop.planner.config.name
+            self._planner_choice = gui.add_dropdown("planner", planner_names(), initial_value=planner)
+            self._planner_choice.on_update(lambda _: self.select_planner(self._planner_choice.value))
+            self._pause = gui.add_button("Pause")
+            self._pause.on_click(lambda _: self.toggle_pause())
+            gui.add_button("Step").on_click(lambda _: self.step())
+            gui.add_button("Reset").on_click(lambda _: self.request_reset())
+            gui.add_button("Re-place the ball").on_click(lambda _: self.request_replace_ball())
+            self._scenario_box = gui.add_folder("scenario")
+            self._status = gui.add_markdown("")
+        with gui.add_folder("Readouts"):
+            self._readouts = gui.add_markdown("")
+        with gui.add_folder("Plots"):
+            self.plots = LivePlots(gui)
+        self._weights_box = gui.add_folder("Cost weights")
+        with self._weights_box:
+            self._save_path = gui.add_text("File", "gui_weights.toml")
+            gui.add_button("Save weights").on_click(lambda _: self._save_clicked())
+        self._planner_box = gui.add_folder("Planner")
+        self._camera_on_hand()
+
+    def _camera_on_hand(self) -> None:
+        # 25 cm from the ball's resting point, from the side and above
         rest = np.asarray(self.run.scene.ball_rest_pos, dtype=float)
         camera = self.server.initial_camera
         camera.look_at = tuple(rest)
         camera.position = tuple(rest + np.array([0.18, -0.14, 0.12]))
         camera.up = (0.0, 0.0, 1.0)
-        self._bodies = add_geoms(scene, self.run.scene.model)
+
+    def _build_for_run(self) -> None:
+        """The scene and the controls that depend on the run: geoms, task options, scenario
+        actions, weights, planner parameters."""
+        gui, scene = self.server.gui, self.server.scene
+        self.scene_view = SceneView(scene, self.run.plant.model)
         self._in_hand = scene.add_icosphere("/target/in_hand", 0.004, (0, 200, 0))
         self._target = scene.add_frame("/target/orientation", axes_length=0.03, axes_radius=0.0015)
         self._draw()
-
-    def _build_controls(self) -> None:
-        gui = self.server.gui
-        with gui.add_folder("Run"):
-            self._pause = gui.add_button("Pause")
-            self._pause.on_click(lambda _: self.toggle_pause())
-            gui.add_button("Reset").on_click(lambda _: self.request_reset())
-            gui.add_button("Re-place the ball").on_click(lambda _: self.request_replace_ball())
-            self._status = gui.add_markdown("")
-        with gui.add_folder("Readouts"):
-            self._readouts = gui.add_markdown("")
-        with gui.add_folder("Cost weights"):
+        self._run_handles: list = []
+        with self._option_box:
+            for option, choices in get_task_class(self.spec.task).option_choices.items():
+                current = str(getattr(self.task, f"{option}_name", getattr(self.task, option, choices[0])))
+                choice = gui.add_dropdown(option, tuple(map(str, choices)), initial_value=current)
+                choice.on_update(lambda _, o=option, c=choice: self.select_task_option(o, c.value))
+                self._run_handles.append(choice)
+        with self._scenario_box:
+            for action in self.task.scenario_actions:
+                button = gui.add_button(action.capitalize())
+                button.on_click(lambda _, a=action: self.request_scenario_action(a))
+                self._run_handles.append(button)
+        self.weights = weight_controls(self.spec.task, self.task.cost)
+        with self._weights_box:
             self.weight_handles = {c.name: self._add_control(c, weight_value(self.task.cost, c)) for c in self.weights}
-            self._save_path = gui.add_text("File", "gui_weights.toml")
-            gui.add_button("Save weights").on_click(lambda _: self._save_clicked())
-        with gui.add_folder("Planner"):
-            self.planner_handles = {
-                c.name: self._add_control(c, float(getattr(self.loop.planner.config, c.name)))
-                for c in self.planner_params
-            }
+        self._build_planner_controls()
 
-    def _add_control(self, control: Control, value: float) -> dict:
-        """A slider (log10 of the value on a log scale) and a typed value, kept in step."""
+    def _build_planner_controls(self) -> None:
+        for handles in getattr(self, "planner_handles", {}).values():
+            for key in ("slider", "number", "auto"):
+                if key in handles:
+                    handles[key].remove()
+        config = self.loop.planner.config
+        self.planner_params = planner_controls(config)
+        with self._planner_box:
+            self.planner_handles = {c.name: self._add_control(c, getattr(config, c.name)) for c in self.planner_params}
+
+    def _remove_run_controls(self) -> None:
+        for handle in self._run_handles:
+            handle.remove()
+        for handles in self.weight_handles.values():
+            handles["slider"].remove()
+            handles["number"].remove()
+
+    def _add_control(self, control: Control, value: float | None) -> dict:
+        """A slider (log10 of the value on a log scale) and a typed value, kept in step; for an
+        optional parameter a checkbox too (off: None, e.g. mppi's adapted temperature)."""
         gui = self.server.gui
         low, high = control.slider_range
         label = control.name + (" (log10)" if control.log else "")
-        slider = gui.add_slider(label, low, high, (high - low) / SLIDER_STEPS, control.to_slider(value))
-        number = gui.add_number(control.name, value)
-        handles = {"slider": slider, "number": number, "syncing": False}
+        shown = control.low if value is None else value
+        step = 1.0 if control.integer and not control.log else (high - low) / SLIDER_STEPS
+        slider = gui.add_slider(label, low, high, step, control.to_slider(shown))
+        number = gui.add_number(control.name, shown, step=1 if control.integer else None)
+        handles: dict = {"slider": slider, "number": number, "syncing": False}
+        if control.optional:
+            handles["auto"] = gui.add_checkbox(f"{control.name}: fixed", value is not None)
+
+            def from_checkbox(_event: object) -> None:
+                if not handles["syncing"]:
+                    self._apply(control, number.value, handles)
+
+            handles["auto"].on_update(from_checkbox)
 
         def from_slider(_event: object) -> None:
             if not handles["syncing"]:
@@ -217,22 +324,28 @@ class GuiSession:
         return handles
 
     def _apply(self, control: Control, value: float, handles: dict) -> None:
+        if control.optional and not handles["auto"].value:
+            value = None
         try:
             applied = self.set_weight(control, value) if control.term else self.set_planner(control, value)
             self._say("")
-        except ConfigError as exc:
-            applied = self.weight(control) if control.term else float(getattr(self.loop.planner.config, control.name))
-            self._say(f"refused: {exc}")
+        except (ConfigError, PlannerError, ValueError) as exc:
+            applied = self.weight(control) if control.term else getattr(self.loop.planner.config, control.name)
+            self._say(f"refused: {one_line(exc)}")
         handles["syncing"] = True
         try:
-            handles["number"].value = applied
-            handles["slider"].value = control.to_slider(applied)
+            shown = control.low if applied is None else applied
+            handles["number"].value = shown
+            handles["slider"].value = control.to_slider(shown)
+            if "auto" in handles:
+                handles["auto"].value = applied is not None
         finally:
             handles["syncing"] = False
 
     def _say(self, text: str) -> None:
         self.message = text
-        self._status.content = text
+        if hasattr(self, "_status"):
+            self._status.content = text
 
     # --- what the controls do (also called by tests and scripts) ----------------------------
 
@@ -240,33 +353,98 @@ class GuiSession:
         return weight_value(self.task.cost, control)
 
     def set_weight(self, control: Control, value: float) -> float:
-        """The planner's weight set to `value` from its next iteration on; ConfigError out of bounds."""
-        with self._cost_lock:
-            self.task.set_cost(with_weight(self.task.cost, control, value))
+        """The planner's weight set to `value` from its next cost evaluation on; ConfigError out of bounds."""
+        self.task.set_cost(with_weight(self.task.cost, control, value))
         return self.weight(control)
 
-    def set_planner(self, control: Control, value: float) -> float:
-        value = control.check(value)
-        if control.name == "sigma":
-            self.loop.planner.set_sigma(value)
+    def planner_config_with(self, name: str, value: float | None) -> SamplingConfig:
+        """The planner's settings with parameter `name` set; ConfigError (one line) if invalid."""
+        try:
+            return planner_config({name: value}, self.planner_settings)
+        except ValueError as exc:  # pydantic's ValidationError and PlannerError are ValueErrors
+            raise ConfigError(f"{name}: {one_line(exc)}") from None
+
+    def set_planner(self, control: Control, value: float | None) -> float | None:
+        """The planner's parameter set from its next iteration on (done by the control loop's
+        thread); ConfigError (one line) out of bounds or not valid with the others."""
+        value = None if value is None else control.check(value)
+        config = self.planner_config_with(control.name, value)
+        self._actions.put(lambda: self.loop.replace_planner(config))
+        self._pending_planner = config
         return value
 
+    @property
+    def planner_settings(self) -> SamplingConfig:
+        """The planner config the loop runs, or the newest one it has been asked to run next."""
+        return self._pending_planner or self.loop.planner.config
+
+    def select_planner(self, name: str) -> None:
+        """Another planner (ps, mppi, cem), keeping K, T, knots, order and sigma; its parameter
+        controls replace the old ones."""
+        if name == self.planner_settings.name:
+            return
+        config = planner_config({"name": name}, self.planner_settings)
+        self._pending_planner = config
+
+        def swap() -> None:
+            self.loop.replace_planner(config)
+            self._build_planner_controls()
+            self._say(f"planner {name}")
+
+        self._actions.put(swap)
+
+    def select_task(self, task: str) -> None:
+        """Another task, with its own defaults (weights, planner, options): a new episode."""
+        if task != self.spec.task:
+            self._switch_to(replace(self.spec, task=task, axis=None, weights_path=None, cost=None, planner={},
+                                    task_options={}))  # fmt: skip
+
+    def select_task_option(self, option: str, value: str) -> None:
+        """A task option with choices (rolling's axis): a new episode with that option."""
+        if option == "axis":
+            self._switch_to(replace(self.spec, axis=value))
+        else:
+            self._switch_to(replace(self.spec, task_options={**self.spec.task_options, option: value}))
+
+    def _switch_to(self, spec: RunSpec) -> None:
+        def switch() -> None:
+            raise _Switch(spec)
+
+        self._actions.put(switch)
+
     def toggle_pause(self) -> None:
-        if self.requests.resume.is_set():
-            self.requests.resume.clear()
+        if self._running.is_set():
+            self._running.clear()
             self._pause.label = "Resume"
         else:
-            self.requests.resume.set()
+            self._running.set()
             self._pause.label = "Pause"
 
+    @property
+    def paused(self) -> bool:
+        return not self._running.is_set()
+
+    def step(self) -> None:
+        """Paused: advance one control period (1/30 s) and hold again."""
+        if self.paused:
+            self._step_once.set()
+
     def request_reset(self) -> None:
-        self.requests.reset = True
+        def reset() -> None:
+            raise _Restart
+
+        self._actions.put(reset)
 
     def request_replace_ball(self) -> None:
-        self.requests.replace_ball = True
+        self._actions.put(lambda: self.loop.replace_ball())
+
+    def request_scenario_action(self, name: str) -> None:
+        """The task's scenario action `name` (catching: "throw") at the next step."""
+        self._actions.put(lambda: self.loop.scenario_action(name))
 
     def save_weights(self, path: str | Path) -> Path:
-        """The current weights as a TOML file `dexmpc run --weights` loads (written atomically)."""
+        """The current weights as a TOML file `dexmpc run --weights` loads (written atomically),
+        with a [planner] table of what the GUI changed in the planner's settings."""
         cost: CostConfig = self.task.cost
         lines = [
             f"# Weights set in `dexmpc gui {self.spec.task}`.",
@@ -275,8 +453,11 @@ class GuiSession:
             "[weights]",
             *(f"{name} = {toml_value(getattr(cost.weights, name), floats=True)}" for name in TERM_NAMES),
         ]
-        if self.loop.planner.config.sigma != self.run.planner.sigma:
-            lines += ["", "[planner]", f"sigma = {toml_value(self.loop.planner.config.sigma)}"]
+        now, start = self.planner_settings.model_dump(), self.run.planner.model_dump()
+        changed = {k: v for k, v in now.items() if v != start[k] and v is not None}
+        if changed:
+            changed = {"name": now["name"], **changed}
+            lines += ["", "[planner]", *(f"{k} = {toml_value(v)}" for k, v in changed.items())]
         return write_text_atomic(path, "\n".join(lines) + "\n")
 
     def _save_clicked(self) -> None:
@@ -288,8 +469,7 @@ class GuiSession:
     # --- the view thread --------------------------------------------------------------------
 
     def _draw(self) -> None:
-        with self._poses_lock:
-            poses, site = self._poses, self._site
+        poses, site = self._latest
         targets = self.task.targets
         hand_to_world = site[3:].reshape(3, 3)
         hand_quat = np.zeros(4)
@@ -298,8 +478,7 @@ class GuiSession:
         mujoco.mju_mulQuat(target_quat, hand_quat, np.asarray(targets.ball_quat, dtype=float))
         in_hand = site[:3] + hand_to_world @ np.asarray(targets.in_hand_point, dtype=float)
         with self.server.atomic():
-            for body, pose in zip(self._bodies, poses, strict=True):
-                body.position, body.wxyz = pose[:3], pose[3:]
+            self.scene_view.update(*poses)
             self._in_hand.position = in_hand
             self._target.position, self._target.wxyz = in_hand, target_quat
 
@@ -309,12 +488,14 @@ class GuiSession:
         next_metrics = 0.0
         while not self._stopped.is_set():
             t0 = wallclock.perf_counter()
-            self._draw()
-            self.view_updates += 1
+            with self._view_lock:  # not while a switch swaps the run and its view
+                self._draw()
+                self.view_updates += 1
             if self.view_updates % READOUT_EVERY == 0:
                 if t0 >= next_metrics:
                     metrics, next_metrics = self.metrics_so_far(), t0 + METRICS_EVERY_S
                 self._readouts.content = self.readout_text(metrics)
+                self.plots.refresh(self.loop.horizon_terms, self.loop.planner.dt)
             wallclock.sleep(max(0.0, period - (wallclock.perf_counter() - t0)))
 
     def metrics_so_far(self) -> dict:
@@ -329,13 +510,27 @@ class GuiSession:
         recent = self.loop.steps["iterations"][-round(CONTROL_HZ) :]
         return float(np.mean(recent)) * CONTROL_HZ if recent else 0.0
 
+    def real_time_factor(self) -> float:
+        """Plant seconds per wall second over the last second of steps (pauses left out)."""
+        clock = self._clock
+        if len(clock) < 2 or clock[-1][1] <= clock[0][1]:
+            return 0.0
+        return (clock[-1][0] - clock[0][0]) / (clock[-1][1] - clock[0][1])
+
     def readout_text(self, metrics: dict) -> str:
         terms = self.loop.log.term_costs[-1] if self.loop.log.term_costs else {}
         rows = [f"| {name} | {value:.4g} |" for name, value in terms.items() if value]
         total = sum(terms.values()) if terms else 0.0
-        paused = "" if self.requests.resume.is_set() else " (paused)"
+        paused = " (paused)" if self.paused else ""
+        plan_times = self.loop.plan_times[-30:]
+        plan_ms = 1e3 * float(np.median(plan_times)) if plan_times else 0.0
+        iterations = self.loop.steps["iterations"][-30:]
+        per_step = float(np.mean(iterations)) if iterations else 0.0
         lines = [
-            f"t = {self.loop.plant.time:.1f} s{paused}, planner {self.iterations_per_second():.0f} it/s",
+            f"{self._run_name()}, {self.loop.planner.config.name}: t = {self.loop.plant.time:.1f} s{paused}",
+            "",
+            f"planner {self.iterations_per_second():.0f} it/s ({per_step:.1f} per step), plan {plan_ms:.0f} ms, "
+            f"real-time factor {self.real_time_factor():.2f}",
             "",
             "| cost term | value |",
             "|---|---|",
@@ -345,7 +540,7 @@ class GuiSession:
             *(f"- {name}: {value:.4g}" for name, value in metrics.items() if isinstance(value, int | float)),
         ]
         if self.error is not None:
-            lines.append(f"\n**stopped: {self.error}**")
+            lines.append(f"\n**stopped: {one_line(self.error)}**")
         return "\n".join(lines)
 
     # --- the end ----------------------------------------------------------------------------
@@ -355,8 +550,8 @@ class GuiSession:
         return self._stopped.wait(timeout)
 
     def close(self) -> None:
-        self.requests.stop = True
-        self.requests.resume.set()
+        self._stop = True
+        self._running.set()
         for thread in self._threads:
             if thread.is_alive():
                 thread.join()

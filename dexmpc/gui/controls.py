@@ -1,5 +1,6 @@
-"""The GUI's controls as data, generated from the configs: one per cost weight (component) and per
-live planner parameter, with bounds from the task's shipped search space where it names the weight.
+"""The GUI's controls as data, generated from the configs: one per cost weight (component), with
+bounds from the task's shipped search space where it names the weight, and one per numeric
+parameter of the running planner's config, with the config's own bounds.
 
 A weight the space does not name gets a range around its value: log over two decades each way
 when it is > 0, linear [0, UNNAMED_HIGH] when it is 0, and linear +-UNNAMED_HIGH for the signed
@@ -10,15 +11,23 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import get_args
+
+from pydantic.fields import FieldInfo
 
 from dexmpc.cost.weights import TERM_NAMES, ConfigError, CostConfig, cost_config_from_dict
-from dexmpc.planners.registry import parameter_field
+from dexmpc.planners.sampling import SamplingConfig
 from dexmpc.tuning.space import COMPONENTS, VECTOR_TERMS, Axis, SearchSpace, default_space_path, load_space
 
 UNNAMED_DECADES = 2.0  # a positive weight no space names: its value x/÷ 10^2
+SLIDER_STEPS = 1000  # slider resolution over its range
 UNNAMED_HIGH = 100.0  # a zero weight no space names: [0, 100]; a signed one: [-100, 100]
 SIGNED_TERMS = ("linear_velocity",)  # weights that may be negative (dexmpc.cost.weights)
-LIVE_PLANNER_FIELDS = ("sigma",)  # what a running planner takes between iterations (SamplingPlanner.set_sigma)
+# planner fields without a control: lock-step only (the GUI runs in real time), or meaningful only
+# with randomized rollouts, which need their parameter ranges (a weights file's [planner] table)
+NO_PLANNER_CONTROL = ("iterations", "variants", "risk_alpha", "risk_aversion")
+LOG_RATIO = 100.0  # a range whose high / low is at least this gets a log slider
+OPEN_LOW_LOG = 1e-3  # the low end of a log slider for a parameter bounded only by > 0
 
 
 @dataclass(frozen=True)
@@ -31,12 +40,16 @@ class Control:
     log: bool
     term: str | None = None
     component: int | None = None
+    integer: bool = False
+    optional: bool = False  # the parameter may be None (mppi's temperature: adapted)
 
     def check(self, value: float) -> float:
-        """`value` if within the bounds; ConfigError (one line) otherwise."""
+        """`value` if within the bounds (a whole number for an integer); ConfigError (one line) otherwise."""
         if not isinstance(value, int | float) or not math.isfinite(value) or not self.low <= value <= self.high:
             raise ConfigError(f"{self.name}: {value!r} is out of bounds [{self.low:g}, {self.high:g}]")
-        return float(value)
+        if self.integer and value != round(value):
+            raise ConfigError(f"{self.name}: {value!r} is not a whole number")
+        return round(value) if self.integer else float(value)
 
     def to_slider(self, value: float) -> float:
         """The slider's position for `value` (log10 of it on a log scale)."""
@@ -44,7 +57,8 @@ class Control:
 
     def from_slider(self, position: float) -> float:
         value = 10.0**position if self.log else position
-        return min(max(value, self.low), self.high)  # the slider's rounding may step just outside
+        value = min(max(value, self.low), self.high)  # the slider's rounding may step just outside
+        return round(value) if self.integer else value
 
     @property
     def slider_range(self) -> tuple[float, float]:
@@ -112,11 +126,27 @@ def weight_controls(task: str, cost: CostConfig) -> list[Control]:
     return controls
 
 
-def planner_controls() -> list[Control]:
-    """A control per planner parameter that can change while it runs, with the config's bounds."""
+def _limits(field: FieldInfo) -> tuple[float, float]:
+    """A field's closed range for a slider: its ge/le, or just inside its gt/lt."""
+    keys = ("ge", "gt", "le", "lt")
+    bounds = {k: getattr(m, k) for m in field.metadata for k in keys if getattr(m, k, None) is not None}
+    low, high = bounds.get("ge", bounds.get("gt")), bounds.get("le", bounds.get("lt"))
+    if "lt" in bounds:
+        high -= (high - low) / SLIDER_STEPS
+    if "gt" in bounds:
+        low = OPEN_LOW_LOG if high - low > 1.0 / OPEN_LOW_LOG else low + (high - low) / SLIDER_STEPS
+    return float(low), float(high)
+
+
+def planner_controls(config: SamplingConfig) -> list[Control]:
+    """A control per numeric parameter of `config`'s planner, with the config's bounds."""
     controls = []
-    for name in LIVE_PLANNER_FIELDS:
-        field = parameter_field(name)
-        limits = {k: getattr(m, k) for m in field.metadata for k in ("ge", "le") if getattr(m, k, None) is not None}
-        controls.append(Control(name, float(limits["ge"]), float(limits["le"]), False))
+    for name, field in type(config).model_fields.items():
+        kinds = {field.annotation} | set(get_args(field.annotation))
+        if name in NO_PLANNER_CONTROL or bool in kinds or not kinds & {int, float}:
+            continue
+        low, high = _limits(field)
+        log = low > 0 and high / low >= LOG_RATIO
+        integer = int in kinds
+        controls.append(Control(name, low, high, log, integer=integer, optional=type(None) in kinds))
     return controls

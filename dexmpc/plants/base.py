@@ -30,6 +30,10 @@ class Observation:
     tendon_lengths: np.ndarray | None = None
 
 
+class ScenarioUnavailable(RuntimeError):
+    """A scenario action asked of a plant that runs none; the message is one line."""
+
+
 class Plant(ABC):
     """What the controller acts on. The closed loop only resets, commands, advances and observes it;
     scenario hooks (re-placing a dropped ball, a task's throws) are for plants that can run them."""
@@ -72,6 +76,11 @@ class Plant(ABC):
         """Run the scenario's hook after a control period (e.g. the next throw). Returns
         "continue", "reset" (the plant was re-posed: restart the plan) or "stop"."""
         return "continue"
+
+    def scenario_action(self, name: str) -> str:
+        """Run the scenario's action `name` now (catching: "throw"); returns as scenario_step does.
+        A plant without a simulated scenario (a physical hand) cannot: ScenarioUnavailable."""
+        raise ScenarioUnavailable(f"{type(self).__name__} runs no simulated scenario: no {name!r} here")
 
     def describe(self) -> dict:
         """What the run JSON records of this plant (config.plant)."""

@@ -42,6 +42,8 @@ class Scenario(Protocol):
 
     def after_control_step(self, scene: Scene, data: mujoco.MjData, rng: np.random.Generator) -> str: ...
 
+    def scenario_action(self, name: str, scene: Scene, data: mujoco.MjData, rng: np.random.Generator) -> str: ...
+
 
 class SimPlant(Plant):
     """`scene`'s hand and ball simulated (the planner's own scene, or a twin's).
@@ -206,7 +208,15 @@ class SimPlant(Plant):
     def scenario_step(self) -> str:
         if self.scenario is None:
             return "continue"
-        verdict = self.scenario.after_control_step(self.scene, self.data, self.rng)
+        return self._scenario_moved(self.scenario.after_control_step(self.scene, self.data, self.rng))
+
+    def scenario_action(self, name: str) -> str:
+        if self.scenario is None:
+            return super().scenario_action(name)
+        return self._scenario_moved(self.scenario.scenario_action(name, self.scene, self.data, self.rng))
+
+    def _scenario_moved(self, verdict: str) -> str:
+        """After a scenario hook: a re-posed plant's kinematics and marker frames made current."""
         if verdict == "reset":
             mujoco.mj_forward(self.model, self.data)
             self._restart_capture()

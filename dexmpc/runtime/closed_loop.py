@@ -94,7 +94,11 @@ class ClosedLoop:
         self.lookahead = check_lookahead(lookahead)
         self.log = EpisodeLog()
         self.steps: dict[str, list[float]] = _new_steps()
+        self.plan_times: list[float] = []  # wall seconds of each planning (lock-step: per control period)
+        # the newest plan's per-step cost terms over its horizon (its best candidate's), for live plots
+        self.horizon_terms: dict[str, np.ndarray] = {}
         self._planner_lock = threading.Lock()  # real-time mode: the planner thread shares the planner
+        self._seed = seed
 
     def close(self) -> None:
         self.plant.close()
@@ -116,6 +120,29 @@ class ClosedLoop:
         self.planner.reset(self.task.initial_ctrl(), self.plant.time)
         self.log = EpisodeLog()
         self.steps = _new_steps()
+        self.plan_times = []
+        self.horizon_terms = {}
+
+    def replace_planner(self, config: SamplingConfig) -> None:
+        """Plan with `config` (any planner) from the next iteration on, keeping the plan in flight
+        where the spline's knots and order allow it, else holding the action being sent. Call it
+        from the control loop's thread (a step callback): the planner thread picks it up between
+        iterations."""
+        planner = build_planner(config, self.backend, self.scene.ctrl_low, self.scene.ctrl_high, seed=self._seed)
+        now = self.plant.time
+        with self._planner_lock:
+            old = self.planner
+            if _spline_of(config) == _spline_of(old.config):
+                planner.nominal = old.nominal
+            else:
+                planner.reset(old.action(now), now)
+            self.planner = planner
+
+    def scenario_action(self, name: str) -> None:
+        """Run the plant scenario's action `name` (catching: "throw" a new ball now); the estimate
+        and the plan start over when it re-posed the plant. Call it from the control loop's thread."""
+        if self.plant.scenario_action(name) == "reset":
+            self._restart_plan()
 
     def _restart_plan(self) -> None:
         """The plant was re-posed: the estimate and the plan start over from the initial commands."""
@@ -210,6 +237,7 @@ class ClosedLoop:
         for _ in range(self.planner.config.iterations):
             result = self.planner.iterate(estimate.state, estimate.time, self.task.objective)
         terms = self.task.objective.term_costs(result.best_sensordata)
+        self.horizon_terms = terms
         return {name: float(v.sum()) for name, v in terms.items()}
 
     def run_lockstep(self, duration: float, on_step: StepCallback | None = None) -> EpisodeResult:
@@ -218,7 +246,7 @@ class ClosedLoop:
         period = 1.0 / CONTROL_HZ
         steps = round(duration * CONTROL_HZ)
         start = wallclock.perf_counter()
-        plan_times = []
+        plan_times = self.plan_times
         for k in range(steps):
             obs = self._observe()
             estimate = self.estimator.estimate(obs)
@@ -264,7 +292,7 @@ class ClosedLoop:
         initial = self.estimator.estimate(first)
         # the estimate the newest plan started from, when it was done (plant clock), how many so far
         shared = {"estimate": initial, "plan": initial, "plan_done": first.time, "iterations": 0}
-        plan_times: list[float] = []
+        plan_times = self.plan_times
         breakdowns: list[dict[str, float]] = [{}]
         readiness: list[float] = []  # per plan: when it was ready after its estimate's time (s)
 
@@ -285,6 +313,7 @@ class ClosedLoop:
                         shared["iterations"] += 1
                     terms = self.task.objective.term_costs(result.best_sensordata)
                     plan_times.append(wallclock.perf_counter() - t0)
+                    self.horizon_terms = terms
                     breakdowns[0] = {name: float(v.sum()) for name, v in terms.items()}
             except BaseException as exc:  # reported by the control loop, which stops
                 failure.append(exc)
@@ -331,6 +360,11 @@ class ClosedLoop:
         wall = wallclock.perf_counter() - start
         metrics = self.episode_metrics(duration, realtime=True)
         return EpisodeResult(metrics, self.log, wall, shared["iterations"], plan_times, self.steps)
+
+
+def _spline_of(config: SamplingConfig) -> tuple[int, int, int]:
+    """What a plan's knots mean: their count, the spline's order and the horizon they span."""
+    return (config.num_knots, config.order, config.horizon)
 
 
 def check_lookahead(value: float | str | None) -> float | str | None:

@@ -94,6 +94,8 @@ class Task(ABC):
     handles_drops: bool = True  # the loop re-places a dropped ball; a task may manage it itself
     # its episodes need a simulated scenario (catching's throws): not run on a physical hand
     needs_scenario: ClassVar[bool] = False
+    # what a user may ask the simulation scenario to do now (the GUI's buttons): see scenario_action
+    scenario_actions: ClassVar[tuple[str, ...]] = ()
     drop_distance: float | None = 0.12  # m; None for tasks whose ball flies (it may be far, not lost)
     # the task's fixed targets, copied into each instance's Targets (an episode may retarget its own);
     # set from the [targets] table of defaults_file
@@ -223,6 +225,12 @@ class Task(ABC):
         (its scene and data). Return "continue", "reset" (the task re-posed the plant: restart
         the planner from the hand's initial commands) or "stop"."""
         return "continue"
+
+    def scenario_action(self, name: str, scene: Scene, data: mujoco.MjData, rng: np.random.Generator) -> str:
+        """The simulation scenario's action `name` (one of `scenario_actions`) now, on a simulated
+        plant's scene and data; returns as after_control_step does. TaskError for another name."""
+        offered = ", ".join(self.scenario_actions) or "none"
+        raise TaskError(f"{self.name} has no scenario action {name!r} (it has: {offered})")
 
     def floor_height(self, ball_radius: float, scene: Scene | None = None) -> float:
         """World z below which the ball counts as on the floor (of `scene`, default the planner's)."""

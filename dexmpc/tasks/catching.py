@@ -82,6 +82,7 @@ class CatchingTask(Task):
     defaults_file = DEFAULTS_DIR / "catching.toml"
     handles_drops = False  # a missed throw ends that throw; the task launches the next
     needs_scenario = True  # the throws
+    scenario_actions = ("throw",)  # a new ball now, the one in flight not scored
     drop_distance = None
     metric_names = ("catch_success_rate", "throws", "catches", "duration_s")
     score_formula = "catch_success_rate"  # caught / throws, in [0, 1]
@@ -198,6 +199,13 @@ class CatchingTask(Task):
         # next throw: hand back to its pose, a new ball in flight
         scene.set_hand_pose(data, self.initial_ctrl())
         data.qvel[:] = 0.0
+        self._launch(scene, data, rng)
+        return "reset"
+
+    def scenario_action(self, name: str, scene: Scene, data: mujoco.MjData, rng: np.random.Generator) -> str:
+        """"throw": the next ball thrown now at the hand as it is; the throw in flight is not scored."""
+        if name != "throw":
+            return super().scenario_action(name, scene, data, rng)
         self._launch(scene, data, rng)
         return "reset"
 
