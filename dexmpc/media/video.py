@@ -16,6 +16,7 @@ Python packages: mujoco, imageio, imageio-ffmpeg, Pillow, numpy.
 from __future__ import annotations
 
 import collections
+import contextlib
 import io
 import os
 import sys
@@ -41,6 +42,7 @@ __all__ = [
     "encode_jpeg",
     "encode_png",
     "ensure_headless_gl",
+    "resolve_camera",
     "sample_frames",
 ]
 
@@ -66,7 +68,9 @@ def _free_camera(model: mujoco.MjModel) -> mujoco.MjvCamera:
     return cam
 
 
-def _resolve_camera(model: mujoco.MjModel, camera: str | int | None) -> int | mujoco.MjvCamera:
+def resolve_camera(model: mujoco.MjModel, camera: str | int | None) -> int | mujoco.MjvCamera:
+    """`camera` (a name, an id, -1 or None: a free camera on the whole model) as the renderer takes
+    it; ValueError (one line) if the model has no such camera."""
     if camera is None:
         return _free_camera(model)
     if isinstance(camera, str):
@@ -88,8 +92,8 @@ class VideoRecorder:
 
     Call :meth:`capture` once per ``1 / fps`` seconds of simulated time. With
     ``path=None`` nothing is written (frames are only kept, see ``keep_frames``).
-    If no OpenGL context can be created, the recorder warns once and becomes a
-    no-op (``available`` is False).
+    If no OpenGL context can be created, the recorder warns once, keeps the reason
+    in ``error`` and becomes a no-op (``available`` is False).
 
     The video is written to a temporary name beside ``path`` and renamed to it by
     :meth:`close`, so a failed or interrupted run leaves no broken file; if writing
@@ -118,7 +122,7 @@ class VideoRecorder:
         self.fps = fps
         self.frame_count = 0
         self.available = False
-        self._camera = _resolve_camera(model, camera)
+        self._camera = resolve_camera(model, camera)
         self._frames: collections.deque[np.ndarray] = collections.deque(maxlen=max(keep_frames, 0))
         self._writer: Any = None
         self._renderer: mujoco.Renderer | None = None
@@ -134,8 +138,9 @@ class VideoRecorder:
             reason += f"; MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}"
             if _MUJOCO_PREIMPORTED_WITHOUT_GL:
                 reason += "; mujoco was imported before MUJOCO_GL was set"
+            self.error = f"no OpenGL context ({reason})"
             warnings.warn(
-                f"video disabled: no OpenGL context ({reason}); metrics are unaffected",
+                f"video disabled: {self.error}; metrics are unaffected",
                 RuntimeWarning,
                 stacklevel=2,
             )
@@ -190,7 +195,14 @@ class VideoRecorder:
             except Exception:  # the file is removed anyway
                 pass
         if self._partial is not None:
-            self._partial.unlink(missing_ok=True)
+            with contextlib.suppress(FileNotFoundError, NotADirectoryError):  # its folder may be gone too
+                self._partial.unlink()
+
+    def discard(self) -> None:
+        """Stop without a video: remove the temporary file, free GL (a cancelled recording)."""
+        self.path = None
+        self._discard()
+        self.close()
 
     def close(self) -> Path | None:
         """Finish the video (rename it from its temporary name), free GL; return its path (None if
