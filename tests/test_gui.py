@@ -208,3 +208,25 @@ def test_log_controls_span_their_bounds():
     controls = weight_controls("rolling", get_task_class("rolling").defaults_for()[0])
     orientation = next(c for c in controls if c.name == "orientation")
     assert orientation.log and orientation.slider_range == (0.0, math.log10(2000.0))
+
+
+def test_every_weight_typed_by_a_websocket_client_reaches_the_planner():
+    from dexmpc.gui.bench import bench_gui
+
+    result = bench_gui("rolling", seconds=1.5, nthread=1)
+    assert result["weight_changes_sent"] >= 2 and result["weight_changes_used"] == result["weight_changes_sent"]
+
+
+def test_bench_gui_refuses_a_json_path_in_a_missing_folder(tmp_path, capsys):
+    status = main(["bench", "gui", "--json", str(tmp_path / "missing" / "out.json")])
+    assert status == 2 and capsys.readouterr().err.startswith("dexmpc: error: ")
+
+
+def test_record_writes_an_mp4_of_the_next_seconds(session, tmp_path):
+    recording = session.record(0.2, tmp_path / "clip.mp4")
+    assert _wait_for(lambda: recording.done, timeout=60.0) and recording.status == f"saved {tmp_path / 'clip.mp4'}"
+
+
+def test_a_recording_to_a_missing_folder_is_refused(session, tmp_path):
+    with pytest.raises(ConfigError):
+        session.record(1.0, tmp_path / "missing" / "clip.mp4")

@@ -26,6 +26,7 @@ import numpy as np
 from dexmpc.cost.weights import TERM_NAMES, ConfigError, CostConfig
 from dexmpc.gui.controls import Control, planner_controls, weight_controls, weight_value, with_weight
 from dexmpc.gui.plots import LivePlots
+from dexmpc.gui.recording import Recording
 from dexmpc.gui.scene_view import SceneView, geom_poses
 from dexmpc.planners.registry import PlannerError, planner_config, planner_names
 from dexmpc.planners.sampling import SamplingConfig
@@ -92,6 +93,7 @@ class GuiSession:
         self._stop = False
         self._view_lock = threading.Lock()  # the view and the loop it shows, swapped as one on a switch
         self.view_updates = 0  # the 3D view's updates so far (benchmarks read it)
+        self.recording: Recording | None = None  # the newest "record" (its status stays on the page)
         self.error: BaseException | None = None
         self.message = ""
         self._stopped = threading.Event()
@@ -145,6 +147,11 @@ class GuiSession:
         plan_s = loop.plan_times[-1] if loop.plan_times else 0.0
         iterations = loop.steps["iterations"][-1] if loop.steps["iterations"] else 0.0
         self.plots.add(now, terms, plan_s, iterations)
+        recording = self.recording
+        if recording is not None and not recording.full:
+            recording.add(now, plant.data.qpos)
+            if recording.full:
+                recording.write_async()
         self._do_requests()
 
     def _do_requests(self) -> None:
@@ -194,6 +201,7 @@ class GuiSession:
     def _switch(self, spec: RunSpec) -> None:
         """Load `spec` (another task, axis or plant setting); on bad settings keep the run there was."""
         old = self.loop
+        self._finish_recording()  # what it has of the old run; the next run's plant may differ
         with self._view_lock:
             try:
                 self._load_run(spec)
@@ -230,6 +238,10 @@ class GuiSession:
             gui.add_button("Re-place the ball").on_click(lambda _: self.request_replace_ball())
             self._scenario_box = gui.add_folder("scenario")
             self._status = gui.add_markdown("")
+        with gui.add_folder("Record"):
+            self._record_seconds = gui.add_number("seconds", 10.0, min=0.1, max=120.0, step=0.1)
+            self._record_path = gui.add_text("video file", "gui_recording.mp4")
+            gui.add_button("Record").on_click(lambda _: self._record_clicked())
         with gui.add_folder("Readouts"):
             self._readouts = gui.add_markdown("")
         with gui.add_folder("Plots"):
@@ -442,6 +454,26 @@ class GuiSession:
         """The task's scenario action `name` (catching: "throw") at the next step."""
         self._actions.put(lambda: self.loop.scenario_action(name))
 
+    def record(self, seconds: float, path: str | Path) -> Recording:
+        """An MP4 of the plant over the next `seconds` of its time (written when they are in, in a
+        low-priority thread); ConfigError (one line) for bad settings or while one is being made."""
+        if self.recording is not None and not self.recording.done:
+            raise ConfigError(f"a recording is under way ({self.recording.status})")
+        self.recording = Recording(self.run.plant.model, seconds, path)
+        return self.recording
+
+    def _record_clicked(self) -> None:
+        try:
+            self._say(self.record(self._record_seconds.value, self._record_path.value).status)
+        except ConfigError as exc:
+            self._say(f"not recording: {one_line(exc)}")
+
+    def _finish_recording(self) -> None:
+        """A recording under way is written with the frames it has."""
+        recording = self.recording
+        if recording is not None and not recording.full and recording.frame_count:
+            recording.write_async()  # the frames kept so far
+
     def save_weights(self, path: str | Path) -> Path:
         """The current weights as a TOML file `dexmpc run --weights` loads (written atomically),
         with a [planner] table of what the GUI changed in the planner's settings."""
@@ -539,6 +571,8 @@ class GuiSession:
             "",
             *(f"- {name}: {value:.4g}" for name, value in metrics.items() if isinstance(value, int | float)),
         ]
+        if self.recording is not None:
+            lines.append(f"\nvideo: {self.recording.status}")
         if self.error is not None:
             lines.append(f"\n**stopped: {one_line(self.error)}**")
         return "\n".join(lines)
@@ -555,5 +589,7 @@ class GuiSession:
         for thread in self._threads:
             if thread.is_alive():
                 thread.join()
+        if self.recording is not None and not self.recording.done:
+            self.recording.cancel()
         self.loop.close()
         self.server.stop()
