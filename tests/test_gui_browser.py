@@ -23,6 +23,7 @@ pytestmark = pytest.mark.skipif(
 
 from PIL import Image  # noqa: E402
 from selenium.webdriver.common.by import By  # noqa: E402
+from selenium.common.exceptions import TimeoutException  # noqa: E402
 from selenium.webdriver.common.keys import Keys  # noqa: E402
 
 from dexmpc.gui.app import GuiSession  # noqa: E402
@@ -71,8 +72,16 @@ def browser(session):
 
 
 def _canvas(browser) -> np.ndarray:
-    canvas = max(browser.find_elements(By.TAG_NAME, "canvas"), key=lambda c: c.size["width"] * c.size["height"])
-    return np.asarray(Image.open(io.BytesIO(canvas.screenshot_as_png)).convert("L"), dtype=float)
+    """The 3D canvas (the largest) as grey levels; a screenshot the busy renderer does not answer
+    within chromedriver's 10 s is asked for again, until WAIT_S."""
+    end = time.monotonic() + WAIT_S
+    while True:
+        canvas = max(browser.find_elements(By.TAG_NAME, "canvas"), key=lambda c: c.size["width"] * c.size["height"])
+        try:
+            return np.asarray(Image.open(io.BytesIO(canvas.screenshot_as_png)).convert("L"), dtype=float)
+        except TimeoutException:
+            if time.monotonic() > end:
+                raise
 
 
 def _drawn(browser) -> bool:
