@@ -13,7 +13,8 @@ import pytest
 from conftest import one_error_line
 
 from dexmpc.cli.argtypes import field_limits
-from dexmpc.cli.main import PLANNER_FLAGS, UsageError, _join_dashed_values, build_parser, main
+from dexmpc.cli.main import UsageError, _join_dashed_values, build_parser, main
+from dexmpc.cli.planner_args import PLANNER_FLAGS
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.scene import build_scene
 from dexmpc.planners.registry import parameter_field

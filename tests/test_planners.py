@@ -198,7 +198,7 @@ def test_a_bad_planner_in_a_tasks_data_is_a_config_error(tmp_path):
 
 
 def test_eval_runs_its_episodes_with_the_planner_named():
-    (spec,) = plan_episodes(["flipping"], duration=0.1, planner="cem")
+    (spec,) = plan_episodes(["flipping"], duration=0.1, planner={"name": "cem"})
     assert run_episode(spec)["result"]["config"]["planner"]["name"] == "cem"
 
 

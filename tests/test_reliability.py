@@ -20,7 +20,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dexmpc.cli import eval_cmd
-from dexmpc.cli.main import UsageError, _planner_overrides, _run_task_options, build_parser, main
+from dexmpc.cli.main import UsageError, _run_task_options, build_parser, main
+from dexmpc.cli.planner_args import planner_overrides
 from dexmpc.cost.weights import TERM_NAMES, ConfigError, CostConfig, load_cost_config
 from dexmpc.models.official import OFFICIAL_ACTUATORS
 from dexmpc.models.scene import SceneOptions, build_scene
@@ -418,6 +419,6 @@ def test_fuzz_numeric_options_parse_or_give_one_line(scene, command, picks):
         args = build_parser().parse_args(argv)
         if command == "run":
             _run_task_options(args)
-            planner_settings(RollingTask.planner_defaults, _planner_overrides(args), scene.model)
+            planner_settings(RollingTask.planner_defaults, planner_overrides(args), scene.model)
     except (UsageError, ConfigError, TaskError) as exc:
         assert "\n" not in str(exc) and str(exc)

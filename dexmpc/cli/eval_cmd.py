@@ -21,8 +21,8 @@ from rich.table import Table
 
 from dexmpc.cli import EXIT_FAILED, EXIT_INTERRUPTED, PROG
 from dexmpc.cli.argtypes import duration_seconds, integer, seed
+from dexmpc.cli.planner_args import add_planner_arguments, planner_overrides
 from dexmpc.cli.plant_args import add_plant_arguments, plant_options
-from dexmpc.planners.registry import planner_names
 from dexmpc.runtime.evaluate import (
     DEFAULT_EVAL_DURATION_S,
     EVAL_TASKS,
@@ -89,11 +89,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         help="weights TOML merged over TASK's defaults (rolling: all axes); repeat for several tasks",
     )
     parser.add_argument("--throws", metavar="N", type=integer(1), default=100, help="catching throws (default: 100)")
-    parser.add_argument(
-        "--planner",
-        choices=planner_names(),
-        help="every episode's planner, ps, mppi or cem, at each task's K, T, knots, sigma and iterations "
-        "(default: each task's; see docs/planners.md)",
+    add_planner_arguments(
+        parser,
+        title="planner (default: each task's; see docs/planners.md)",
+        planner_help="every episode's planner, ps, mppi or cem, at each task's K, T, knots, sigma and iterations "
+        "(default: each task's); the parameter flags below set every episode's",
     )
     add_plant_arguments(parser)
     parser.set_defaults(func=run)
@@ -116,6 +116,7 @@ def run(args: argparse.Namespace, episode_fn=None) -> int:
     """The command; episode_fn: a stand-in for `run_episode` (see `run_episodes`)."""
     tasks = parse_tasks(args.tasks)
     weights = parse_weights(args.weights)
+    planner = planner_overrides(args)
     plant = plant_options(args)
     plant["plant"].check_model_loads()  # before any worker starts
     specs = plan_seeded_episodes(
@@ -125,7 +126,7 @@ def run(args: argparse.Namespace, episode_fn=None) -> int:
         weights=weights,
         throws=args.throws,
         plant_options=plant,
-        planner=args.planner,
+        planner=planner,
     )
     out = prepare_out(args.out)
     workers = min(args.workers or os.cpu_count() or 1, len(specs))
@@ -143,7 +144,7 @@ def run(args: argparse.Namespace, episode_fn=None) -> int:
             "joint_feedback": plant["joint_feedback"],
         },
         "workers": workers,
-        **({"planner": args.planner} if args.planner else {}),
+        **({"planner": planner} if planner else {}),
         "weights": weights,
         "out": str(out),
     }

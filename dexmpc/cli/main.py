@@ -59,11 +59,12 @@ from dexmpc.cli.argtypes import (
     point3,
     seed,
 )
+from dexmpc.cli.planner_args import add_planner_arguments, planner_overrides
 from dexmpc.cli.plant_args import add_plant_arguments, plant_options
 from dexmpc.cli.robust_args import add_robust_arguments, robust_settings
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.official import ModelLoadError
-from dexmpc.planners.registry import config_type, owners, parameter_field, planner_names
+from dexmpc.planners.registry import parameter_field, planner_names
 from dexmpc.runtime.bench import bench_planner, machine_info
 from dexmpc.runtime.bench_tracker import bench_tracker
 from dexmpc.runtime.closed_loop import PlantDiverged
@@ -75,24 +76,6 @@ from dexmpc.tasks.base import TaskError
 from dexmpc.tasks.registry import task_names
 from dexmpc.tasks.registry import task_options as accepted_task_options
 from dexmpc.text import one_line
-
-# `dexmpc run --flag` (dest) -> planner config field (dexmpc.planners: the shared sampling ones, then
-# each planner's own); each flag's type (limits) and help come from the field
-PLANNER_FLAGS = {
-    "order": "order",
-    "knots": "num_knots",
-    "samples": "num_samples",
-    "horizon": "horizon",
-    "sigma": "sigma",
-    "plan_iterations": "iterations",
-    "noise_correlation": "noise_correlation",
-    "shared_actuators": "shared_noise_actuators",  # names, resolved against the model by run_task
-    "temperature": "temperature",
-    "ess_fraction": "ess_fraction",
-    "elites": "num_elites",
-    "std_min": "std_min",
-    "smoothing": "smoothing",
-}
 
 
 class UsageError(Exception):
@@ -215,24 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--nthread", type=integer(1), help="rollout threads (default: CPU count)")
     add_plant_arguments(run)
-    plan = run.add_argument_group("planner (default: the task's, Table I unless tuned; see docs/planners.md)")
-    plan.add_argument(
-        "--planner",
-        choices=planner_names(),
-        help="sampling planner: ps (Predictive Sampling), mppi or cem (default: the task's, ps); "
-        "another than the task's keeps the task's K, T, knots, order, sigma and iterations",
-    )
-    for flag, name in PLANNER_FLAGS.items():
-        if flag == "shared_actuators":  # actuator names, not the field's indices: its own flag, below
-            continue
-        field = parameter_field(name)
-        plan.add_argument(f"--{flag.replace('_', '-')}", type=from_field(field), help=field.description)
-    plan.add_argument(
-        "--shared-actuators",
-        metavar="NAMES",
-        help="actuators in the shared draw: all, or comma-separated names such as index_mcp,index_pip "
-        "(default: the task's; flipping_arm shares the four fingers' only)",
-    )
+    add_planner_arguments(run)
     add_robust_arguments(run)
     run.set_defaults(func=_cmd_run)
 
@@ -461,20 +427,6 @@ def _run_task_options(args: argparse.Namespace) -> dict:
     return {o: getattr(args, o) for o in RUN_TASK_FLAGS if o != "axis" and getattr(args, o) is not None}
 
 
-def _planner_overrides(args: argparse.Namespace) -> dict:
-    """--planner and the planner flags given, as planner settings (`name` and config fields);
-    ConfigError (one line) for a flag of another planner than --planner's (without --planner, the
-    planner's own settings check, in run_task, names the parameter)."""
-    given = {flag: field for flag, field in PLANNER_FLAGS.items() if getattr(args, flag) is not None}
-    if args.planner is None:
-        return {field: getattr(args, flag) for flag, field in given.items()}
-    for flag, field in given.items():
-        if field not in config_type(args.planner).model_fields:
-            theirs = " and ".join(owners(field))
-            raise ConfigError(f"--{flag.replace('_', '-')} is a parameter of {theirs}, not of --planner {args.planner}")
-    return {"name": args.planner, **{field: getattr(args, flag) for flag, field in given.items()}}
-
-
 def _cmd_run(args: argparse.Namespace) -> int:
     model = args.model or ("official" if args.model_path else "ours")
     options = _run_task_options(args)
@@ -492,7 +444,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         model_path=args.model_path,
         weights_path=args.weights,
         task_options=options,
-        planner={**_planner_overrides(args), **robust_settings(args)},
+        planner={**planner_overrides(args), **robust_settings(args)},
         realtime=realtime,
         nthread=args.nthread,
         viewer=args.viewer,

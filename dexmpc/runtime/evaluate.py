@@ -33,7 +33,7 @@ from dexmpc.cost.weights import ConfigError, load_cost_config
 from dexmpc.media.plots import plot_ball_height, plot_rotation, plot_term_costs, rotation_angle, term_cost_series
 from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.runtime.bench import machine_info as bench_machine_info
-from dexmpc.runtime.episode import file_planner, run_task
+from dexmpc.runtime.episode import file_planner, planner_settings, run_task
 from dexmpc.runtime.outputs import check_output_path, write_json, write_text_atomic
 from dexmpc.runtime.over_seeds import SEED_SEPARATOR, seeded_name, summarize, summary_markdown
 from dexmpc.runtime.pool import WorkerPool
@@ -104,13 +104,14 @@ def plan_episodes(
     weights: Mapping[str, str] | None = None,
     throws: int = 100,
     plant_options: Mapping[str, object] | None = None,
-    planner: str | None = None,
+    planner: Mapping[str, object] | None = None,
 ) -> list[EpisodeSpec]:
     """The episodes for `tasks`, as each task's `eval_episodes` declares. duration None:
     DEFAULT_EVAL_DURATION_S, or, for a task with an `until_done_text` (catching), until it stops
-    itself (catching: after its `throws` throws). `planner`: every episode's planner by name (ps,
-    mppi, cem; None: the task's) at the task's shared settings. Weights files (and their [planner]
-    tables) are read here, so a bad one fails before any run."""
+    itself (catching: after its `throws` throws). `planner`: every episode's planner settings over
+    its task's (`name`: ps, mppi, cem, at the task's shared settings, and parameters; None: the
+    task's). Weights files (and their [planner] tables) and the planner settings are checked here,
+    against every task, so a bad one fails before any run."""
     weights = dict(weights or {})
     for task in tasks:
         get_task_class(task)
@@ -120,11 +121,16 @@ def plan_episodes(
             f"--weights names task(s) {', '.join(unknown)} that are not evaluated (tasks: {', '.join(tasks)})"
         )
     resolved: dict[str, str] = {}
-    for task, path in weights.items():
+    for task in tasks:
         cls = get_task_class(task)
-        load_cost_config(path, cls.default_cost)  # ConfigError with the reason
-        file_planner(path, cls.planner_defaults, build_scene(SceneOptions(**cls.scene_overrides)).model)
-        resolved[task] = str(Path(path).expanduser().resolve())
+        path = weights.get(task)
+        if path is None and not planner:
+            continue
+        model = build_scene(SceneOptions(**cls.scene_overrides)).model
+        if path is not None:
+            load_cost_config(path, cls.default_cost)  # ConfigError with the reason
+            resolved[task] = str(Path(path).expanduser().resolve())
+        planner_settings(file_planner(path, cls.planner_defaults, model), dict(planner or {}), model)
     eval_options = {"throws": int(throws)}
     specs: list[EpisodeSpec] = []
     for task in tasks:
@@ -143,7 +149,7 @@ def plan_episodes(
                     weights_path=resolved.get(task),
                     task_options=options,
                     plant_options=dict(plant_options or {}),
-                    planner={"name": planner} if planner else {},
+                    planner=dict(planner or {}),
                 )
             )
     return specs
