@@ -3,6 +3,7 @@
     dexmpc search TASK [--space FILE] [--strategy grid|cmaes|tpe|random] [--budget N] [--duration S]
                        [--seeds N] [--workers N] [--ray ADDRESS] [--storage URL] [--study NAME]
                        [--out DIR] [--eval-timeout S] [--axis AXIS] [--task-option K=V] [--retry-failed]
+                       [--planner ps|mppi|cem] [planner settings]
 
 Running the same command again resumes the search (see dexmpc.tuning.search).
 """
@@ -21,6 +22,7 @@ from rich.table import Table
 
 from dexmpc.cli import EXIT_INTERRUPTED, PROG
 from dexmpc.cli.argtypes import duration_seconds, integer, non_negative_seconds, seed
+from dexmpc.cli.planner_args import add_planner_arguments, planner_overrides
 from dexmpc.tasks.registry import get_task_class
 from dexmpc.tuning.search import SearchInterrupted, SearchSettings, run_search
 from dexmpc.tuning.space import default_space_path, load_space
@@ -110,6 +112,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     )
     search.add_argument("--retry-failed", action="store_true", help="on resume, run failed evaluations again")
     search.add_argument("--sampler-seed", metavar="N", type=seed, default=0, help="seed of the sampler (default: 0)")
+    add_planner_arguments(
+        search,
+        title="planner of every evaluation (default: the task's; a space's [planner.NAME] axes vary its "
+        "parameters; see docs/planners.md)",
+    )
     search.set_defaults(func=run)
     return search
 
@@ -158,6 +165,7 @@ def run(args: argparse.Namespace) -> int:
         task_options=dict(args.task_option),
         retry_failed=args.retry_failed,
         seed=args.sampler_seed,
+        planner=planner_overrides(args),
     )
 
     stderr = Console(stderr=True)

@@ -32,11 +32,13 @@ EvalFn = Callable[[dict], dict]
 
 def run_evaluation(request: dict) -> dict:
     """Run one weight combination: ``request`` = {"task", "axis", "duration", "seeds", "cost",
-    "task_options"}; returns {"metrics" (averaged over seeds), "per_seed", "score", "wall_s",
-    "cpu_s", "simulated_s"}. Raises on any failure (the executor records the reason)."""
+    "task_options", and optionally "planner" (RunSpec's planner settings)}; returns {"metrics"
+    (averaged over seeds), "per_seed", "score", "wall_s", "cpu_s", "simulated_s", "planner" (the
+    planner config the runs had)}. Raises on any failure (the executor records the reason)."""
     start, cpu_start = time.perf_counter(), time.process_time()
     cost = CostConfig.model_validate(request["cost"])
     per_seed = []
+    planner: dict = {}
     for seed in range(int(request.get("seeds", 1))):
         spec = RunSpec(
             request["task"],
@@ -46,9 +48,11 @@ def run_evaluation(request: dict) -> dict:
             nthread=1,
             cost=cost,
             task_options=request.get("task_options") or {},
+            planner=request.get("planner") or {},
         )
         result, _log = run_task(spec)
         per_seed.append(result["metrics"])
+        planner = result["config"]["planner"]  # the same for every seed
     metrics = average_metrics(per_seed)
     return {
         "metrics": metrics,
@@ -57,6 +61,7 @@ def run_evaluation(request: dict) -> dict:
         "wall_s": time.perf_counter() - start,
         "cpu_s": time.process_time() - cpu_start,  # this process's CPU time: independent of the load
         "simulated_s": float(request["duration"]) * len(per_seed),
+        "planner": planner,
     }
 
 

@@ -3,7 +3,9 @@
 - ``ranked.csv``: one row per finished evaluation (best score first, failures last): rank, trial id,
   state, each varied weight, the metrics, the score, wall and CPU seconds and, for failures, the reason.
 - ``ranked.md``: the same as a Markdown table, with the search's settings and score formula.
-- ``best_weights.toml``: the best evaluation's full weights, ready for ``dexmpc run TASK --weights``.
+- ``best_weights.toml``: the best evaluation's full weights, ready for ``dexmpc run TASK --weights``;
+  for a search with planner settings or planner axes, also its ``[planner]`` table (the planner's
+  name and the settings the search gave it).
 - ``scores.png``: score per evaluation and the best so far; ``heatmap.png`` for a 2-D grid.
 
 Each is written atomically (a temporary name renamed over it), so an interrupted write leaves the
@@ -96,7 +98,20 @@ def write_best_weights(path: Path, trial: Any, settings: Any, formula: ScoreForm
     for name in TERM_NAMES:
         if name in weights:
             lines.append(f"{name} = {toml_value(weights[name], floats=True)}")
+    planner = planner_table(trial)
+    if planner:
+        lines += ["", "[planner]", *(f"{key} = {toml_value(value)}" for key, value in planner.items())]
     write_text_atomic(path, "\n".join(lines) + "\n")
+
+
+def planner_table(trial: Any) -> dict:
+    """The [planner] table of a trial: the name of the planner it ran and the settings the search
+    gave it (flags and planner axes); empty for a search of weights alone."""
+    settings = dict(trial.user_attrs.get("planner_settings") or {})
+    if not settings:
+        return {}
+    name = settings.pop("name", None) or (trial.user_attrs.get("planner") or {}).get("name")
+    return {**({"name": name} if name else {}), **settings}
 
 
 def _figure(width: float = 6.4, height: float = 4.8):
@@ -177,6 +192,8 @@ def write_reports(study: Any, space: SearchSpace, settings: Any, out: Path, form
         f"{len(complete)} complete, {len(rows) - len(complete)} failed",
         f"- varied: {', '.join(space.names)}; every other weight is the task's default",
     ]
+    if settings.planner:
+        header.append(f"- planner: {', '.join(f'{k} = {v}' for k, v in settings.planner.items())} over the task's")
     try:
         write_csv(paths["csv"], rows, columns)
         write_markdown(paths["md"], rows, columns, header)

@@ -8,8 +8,13 @@ moment it arrives, so every finished evaluation is in the storage (SQLite by def
 Resuming: running the same search again (same --study and --storage) loads the study, marks the
 evaluations that were running when the previous driver stopped (Ctrl-C, kill -9, crash) as failed
 with reason "interrupted", and queues their weights again; nothing that finished is re-run. A study
-remembers its settings (task, axis, duration, seeds, strategy, space) and refuses different ones.
+remembers its settings (task, axis, duration, seeds, strategy, space, and the planner when it is
+not the task's default) and refuses different ones.
 One driver per study at a time (a heartbeat in the study guards it).
+
+Every evaluation runs with the search's planner settings (`SearchSettings.planner`: `--planner`
+and its flags over the task's default planner) and the values of the space's planner axes
+(``[planner.NAME]``); the planner config it ran with is the trial's ``planner`` attribute.
 
 Each evaluation's weights, metrics (averaged over seeds; per seed too), wall time and, for a
 failure, its reason are the trial's user attributes. The trial's value is the task score
@@ -31,6 +36,8 @@ from typing import Any
 
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.scene import SceneOptions, build_scene
+from dexmpc.planners.sampling import SamplingConfig
+from dexmpc.runtime.episode import planner_settings
 from dexmpc.runtime.outputs import check_output_folder, to_jsonable, write_json
 from dexmpc.tasks.registry import get_task_class, make_task
 from dexmpc.text import one_line
@@ -73,6 +80,7 @@ class SearchSettings:
     task_options: dict = field(default_factory=dict)
     retry_failed: bool = False
     seed: int = 0  # the samplers' seed
+    planner: dict = field(default_factory=dict)  # planner settings over the task's (RunSpec.planner)
 
 
 @dataclass
@@ -153,14 +161,19 @@ def _distributions(optuna: Any, space: SearchSpace, strategy: str) -> dict:
     for axis in space.axes:
         if strategy == "grid":
             values = axis.values or ()
-            dists[axis.name] = optuna.distributions.FloatDistribution(min(values), max(values))
+            low, high, log = min(values), max(values), False
         else:
-            low, high = axis.bounds()
-            dists[axis.name] = optuna.distributions.FloatDistribution(low, high, log=axis.log)
+            (low, high), log = axis.bounds(), axis.log
+        if axis.integer:
+            dists[axis.name] = optuna.distributions.IntDistribution(int(low), int(high), log=log)
+        else:
+            dists[axis.name] = optuna.distributions.FloatDistribution(low, high, log=log)
     return dists
 
 
-def _settings_record(settings: SearchSettings, task_described: dict) -> dict:
+def _settings_record(settings: SearchSettings, task_described: dict, planner: SamplingConfig | None) -> dict:
+    """What a study must be resumed with; `planner`: the search's planner config when it is not the
+    task's default (None: the default, not recorded, as in the studies from before planners)."""
     return to_jsonable(
         {
             "task": settings.task,
@@ -169,19 +182,37 @@ def _settings_record(settings: SearchSettings, task_described: dict) -> dict:
             "duration_s": float(settings.duration),
             "seeds": int(settings.seeds),
             "space": settings.space.to_dict(),
+            **({"planner": planner.model_dump()} if planner is not None else {}),
         }
     )
 
 
 def _check_settings(stored: dict, wanted: dict, study_name: str) -> None:
-    for key, value in wanted.items():
+    for key in [*wanted, *(k for k in stored if k not in wanted)]:
+        value = wanted.get(key)
         if stored.get(key) != value:
             shown = "a different search space" if key == "space" else f"{key} = {stored.get(key)!r}"
             asked = "" if key == "space" else f" (this command: {value!r})"
+            if key == "planner":
+                shown, asked = _planner_difference(stored.get(key), value)
             raise ConfigError(
                 f"study {study_name!r} was run with {shown}{asked}; resume it with the same settings "
                 "or start a new one with --study NAME"
             )
+
+
+def _planner_difference(stored: dict | None, wanted: dict | None) -> tuple[str, str]:
+    """The planner settings a study was run with and this command's, as far as they differ."""
+
+    def text(planner: dict | None, keys: list[str]) -> str:
+        if planner is None:
+            return "the task's default planner"
+        return ", ".join([f"planner {planner.get('name')}", *(f"{k} = {planner.get(k)!r}" for k in keys)])
+
+    differ = []
+    if stored is not None and wanted is not None:
+        differ = [k for k in {**stored, **wanted} if k != "name" and stored.get(k) != wanted.get(k)]
+    return text(stored, differ), f" (this command: {text(wanted, differ)})"
 
 
 def _pid_alive(pid: int) -> bool:
@@ -295,7 +326,10 @@ def run_search(
     options = dict(settings.task_options)
     if settings.axis is not None:
         options["axis"] = settings.axis
-    base_cost = task_cls.defaults_for(**options)[0]  # per-option defaults (rolling: per axis)
+    base_cost, base_planner = task_cls.defaults_for(**options)  # per-option defaults (rolling: per axis)
+    planner_model = build_scene(SceneOptions(**task_cls.scene_overrides)).model if settings.planner else None
+    planner = planner_settings(base_planner, settings.planner, planner_model)  # type: ignore[arg-type]
+    space.check_planner(planner)
     if settings.strategy == "grid":
         space.grid()  # every axis needs values
         size = space.grid_size
@@ -336,7 +370,7 @@ def run_search(
         direction="maximize",
         load_if_exists=True,
     )
-    wanted = _settings_record(settings, task_described)
+    wanted = _settings_record(settings, task_described, None if planner == base_planner else planner)
     stored = study.user_attrs.get(SETTINGS_ATTR)
     if stored is None:
         if n_existing:
@@ -364,6 +398,7 @@ def run_search(
         "seeds": int(settings.seeds),
         "task_options": dict(settings.task_options),
     }
+    has_planner = bool(settings.planner or space.planner_axes)
 
     start_info = {
         "study": study_name,
@@ -416,7 +451,11 @@ def run_search(
                 trial.set_user_attr("weights", cost.weights.model_dump(mode="json"))
                 trial.set_user_attr("seeds", int(settings.seeds))
                 trial.set_user_attr("duration_s", float(settings.duration))
-                executor.submit(trial.number, {**request_base, "cost": cost.model_dump(mode="json")})
+                request = {**request_base, "cost": cost.model_dump(mode="json")}
+                if has_planner:
+                    request["planner"] = {**settings.planner, **space.planner_values(params)}
+                    trial.set_user_attr("planner_settings", request["planner"])
+                executor.submit(trial.number, request)
                 running[trial.number] = trial
             if not running:
                 break
@@ -433,6 +472,8 @@ def run_search(
                     trial.set_user_attr("metrics_per_seed", result.get("per_seed", []))
                     trial.set_user_attr("simulated_s", result.get("simulated_s"))
                     trial.set_user_attr("cpu_s", result.get("cpu_s"))
+                    if "planner" in result:
+                        trial.set_user_attr("planner", result["planner"])
                     study.tell(trial, float(score))
                     record["score"] = float(score)
                     record["simulated_s"] = result.get("simulated_s")
@@ -545,6 +586,7 @@ def _summary(
             "score": best.value,
             "params": dict(best.params),
             "weights": best.user_attrs.get("weights"),
+            **({"planner": best.user_attrs["planner"]} if "planner" in best.user_attrs else {}),
             "metrics": best.user_attrs.get("metrics"),
         },
         "outputs": {k: str(v) for k, v in outputs.items()},

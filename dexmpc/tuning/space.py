@@ -18,10 +18,20 @@ A space is a small TOML file; every weight it does not name keeps the task's def
     low = -200
     high = 0
 
+    [planner.temperature]            # a planner parameter, the same keys (MPPI's lambda here)
+    low = 0.1
+    high = 100
+    scale = "log"
+
 An axis needs ``values`` for the grid and ``low``/``high`` for the optimisers; without bounds an
 optimiser searches between the smallest and largest value. Values must be valid for the weight
 (in_hand, orientation, ... are >= 0; linear_velocity may be negative). Two axes may not set the same
 component. The grid size is the product of the axes' value counts.
+
+A ``[planner.NAME]`` axis varies a numeric parameter of the search's planner (sigma, which every
+planner has, MPPI's temperature, CEM's num_elites ...; docs/planners.md); its Optuna name, and its
+column in the reports, is ``planner.NAME``. Integer parameters take integer values and bounds. Its
+values are checked against the planner's own config by `check_planner`, once the planner is known.
 """
 
 from __future__ import annotations
@@ -31,13 +41,36 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-from dexmpc.cost.weights import TERM_NAMES, ConfigError, CostConfig, Weights, cost_config_from_dict, read_toml
+from pydantic import ValidationError
+
+from dexmpc.cost.weights import (
+    TERM_NAMES,
+    ConfigError,
+    CostConfig,
+    Weights,
+    cost_config_from_dict,
+    read_toml,
+    validation_message,
+)
+from dexmpc.planners.registry import PlannerError, config_type, planner_config, planner_names
+from dexmpc.planners.sampling import SamplingConfig
 
 VECTOR_TERMS = tuple(n for n, f in Weights.model_fields.items() if isinstance(f.default, tuple))
 COMPONENTS = "xyz"
 AXIS_KEYS = ("values", "low", "high", "scale")
-TOP_KEYS = ("task", "description", "weights")
+TOP_KEYS = ("task", "description", "weights", "planner")
 SCALES = ("linear", "log")
+PLANNER_PREFIX = "planner."  # a planner axis's name: planner.PARAMETER
+
+
+def numeric_planner_parameters() -> dict[str, bool]:
+    """{parameter: is it an integer} of every planner's numeric parameters (the ones an axis can vary)."""
+    out: dict[str, bool] = {}
+    for name in planner_names():
+        for key, field in config_type(name).model_fields.items():
+            if field.annotation is int or field.annotation in (float, float | None):
+                out[key] = field.annotation is int
+    return out
 
 
 def parse_axis_name(name: str) -> tuple[str, tuple[int, ...] | None]:
@@ -55,13 +88,15 @@ def parse_axis_name(name: str) -> tuple[str, tuple[int, ...] | None]:
 
 @dataclass(frozen=True)
 class Axis:
-    name: str  # as in the file, and the Optuna parameter name
-    term: str
+    name: str  # as in the file (a planner axis: planner.PARAMETER), and the Optuna parameter name
+    term: str  # the weight, or the planner parameter, it sets
     components: tuple[int, ...] | None  # vector components it sets; None for a scalar weight
     values: tuple[float, ...] | None
     low: float | None
     high: float | None
     log: bool
+    planner: bool = False  # a planner parameter, not a weight
+    integer: bool = False  # integer values only (planner parameters such as num_elites)
 
     def bounds(self) -> tuple[float, float]:
         """(low, high) for an optimiser; ConfigError if the axis has none."""
@@ -69,7 +104,8 @@ class Axis:
             return self.low, self.high
         if self.values and len(self.values) >= 2:
             return min(self.values), max(self.values)
-        raise ConfigError(f"weight {self.name!r} has no range for an optimiser: give low and high")
+        what = "planner parameter" if self.planner else "weight"
+        raise ConfigError(f"{what} {self.name!r} has no range for an optimiser: give low and high")
 
     def to_dict(self) -> dict:
         out: dict = {"scale": "log" if self.log else "linear"}
@@ -109,7 +145,7 @@ class SearchSpace:
         """`base` with the axes set to `params` ({axis name: value}); ConfigError if invalid."""
         weights = base.weights.model_dump()
         for axis in self.axes:
-            if axis.name not in params:
+            if axis.planner or axis.name not in params:
                 continue
             value = float(params[axis.name])
             if axis.components is None:
@@ -120,6 +156,31 @@ class SearchSpace:
                     vector[i] = value
                 weights[axis.term] = tuple(vector)
         return cost_config_from_dict({"weights": weights}, base)
+
+    @property
+    def planner_axes(self) -> tuple[Axis, ...]:
+        return tuple(a for a in self.axes if a.planner)
+
+    def planner_values(self, params: dict[str, float]) -> dict[str, float | int]:
+        """The planner parameters `params` ({axis name: value}) set: {parameter: value}."""
+        return {
+            a.term: int(params[a.name]) if a.integer else float(params[a.name])
+            for a in self.planner_axes
+            if a.name in params
+        }
+
+    def check_planner(self, base: SamplingConfig) -> None:
+        """ConfigError (one line) unless every value and bound of every planner axis is valid for
+        the planner `base` (a parameter of another planner, a value out of its limits)."""
+        for axis in self.planner_axes:
+            where = f"{self.source}: {axis.name}"
+            for value in (*(axis.values or ()), *((axis.low, axis.high) if axis.low is not None else ())):
+                try:
+                    planner_config(self.planner_values({axis.name: value}), base)
+                except ValidationError as exc:
+                    raise ConfigError(f"{where}: value {value:g} is not valid ({validation_message(exc)})") from None
+                except PlannerError as exc:
+                    raise ConfigError(f"{where}: {exc}") from None
 
     def to_dict(self) -> dict:
         """A plain, order-preserving description (stored with a study to detect a changed space)."""
@@ -136,7 +197,29 @@ def _number(value: object, where: str) -> float:
 
 def _parse_axis(name: str, table: object, base: CostConfig) -> Axis:
     term, components = parse_axis_name(name)
-    where = f"weights.{name}"
+    axis = _parse_range(f"weights.{name}", table)
+    axis = Axis(name, term, components, axis.values, axis.low, axis.high, axis.log)
+    probe = SearchSpace((axis,), source=f"weights.{name}")
+    for value in (*(axis.values or ()), *((axis.low, axis.high) if axis.low is not None else ())):
+        try:
+            probe.apply({name: value}, base)
+        except ConfigError as exc:
+            raise ConfigError(f"weights.{name}: value {value:g} is not a valid weight ({exc})") from None
+    return axis
+
+
+def _parse_planner_axis(name: str, table: object) -> Axis:
+    numeric = numeric_planner_parameters()
+    if name not in numeric:
+        raise ConfigError(
+            f"planner.{name}: not a numeric planner parameter; valid: {', '.join(numeric)} (docs/planners.md)"
+        )
+    axis = _parse_range(f"planner.{name}", table, integer=numeric[name])
+    return Axis(PLANNER_PREFIX + name, name, None, axis.values, axis.low, axis.high, axis.log, True, numeric[name])
+
+
+def _parse_range(where: str, table: object, *, integer: bool = False) -> Axis:
+    """An axis table's values, bounds and scale (the keys of the module doc), checked as numbers."""
     if not isinstance(table, dict):
         raise ConfigError(f"{where}: must be a table with values and/or low, high (e.g. values = [1, 10])")
     unknown = sorted(set(table) - set(AXIS_KEYS))
@@ -172,14 +255,11 @@ def _parse_axis(name: str, table: object, base: CostConfig) -> Axis:
         if lowest <= 0:
             raise ConfigError(f"{where}: a log-scale axis needs bounds > 0 (got {lowest:g}); use scale = 'linear'")
 
-    axis = Axis(name, term, components, values, low, high, log)
-    probe = SearchSpace((axis,), source=where)
-    for value in (*(values or ()), *((low, high) if low is not None else ())):
-        try:
-            probe.apply({name: value}, base)
-        except ConfigError as exc:
-            raise ConfigError(f"{where}: value {value:g} is not a valid weight ({exc})") from None
-    return axis
+    if integer:
+        for value in (*(values or ()), *((low, high) if low is not None else ())):
+            if value != int(value):
+                raise ConfigError(f"{where}: an integer parameter takes whole numbers (got {value:g})")
+    return Axis(where, where, None, values, low, high, log)
 
 
 def parse_space(
@@ -199,10 +279,17 @@ def parse_space(
         description = data.get("description", "")
         if not isinstance(description, str):
             raise ConfigError("description: must be a string")
-        weights = data.get("weights")
-        if not isinstance(weights, dict) or not weights:
-            raise ConfigError("no weights to vary: add a [weights.NAME] table, e.g. [weights.orientation]")
+        weights = data.get("weights", {})
+        planner = data.get("planner", {})
+        for key, table in (("weights", weights), ("planner", planner)):
+            if not isinstance(table, dict):
+                raise ConfigError(f"{key}: must be tables of axes, e.g. [{key}.NAME]")
+        if not weights and not planner:
+            raise ConfigError(
+                "nothing to vary: add a [weights.NAME] or [planner.NAME] table, e.g. [weights.orientation]"
+            )
         axes = tuple(_parse_axis(str(name), table, base) for name, table in weights.items())
+        axes += tuple(_parse_planner_axis(str(name), table) for name, table in planner.items())
         claimed: dict[tuple[str, int | None], str] = {}
         for axis in axes:
             for comp in axis.components if axis.components is not None else (None,):
