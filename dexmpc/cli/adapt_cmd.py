@@ -2,6 +2,7 @@
 
     dexmpc adapt TASK --describe TEXT --provider openai|anthropic|offline [--model M] [--base-url URL]
                  [--iterations 4] [--run-seconds 30] [--video-seconds 10] [--frames 10] [--out DIR] [--resume]
+                 [--planner ps|mppi|cem] [planner settings; MPPI's lambda: --planner-temperature]
 
 API keys come only from the environment (OPENAI_API_KEY, ANTHROPIC_API_KEY, or --api-key-env).
 
@@ -24,6 +25,7 @@ from rich.table import Table
 
 from dexmpc.cli import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, PROG
 from dexmpc.cli.argtypes import integer, number, seed
+from dexmpc.cli.planner_args import add_planner_arguments, planner_overrides
 from dexmpc.cost.weights import ConfigError
 from dexmpc.runtime.episode import EpisodeInterrupted
 from dexmpc.runtime.spec import SEED_LIMIT
@@ -123,6 +125,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--temperature", type=number(allow_zero=True), help="sampling temperature (default: the server's)")
     p.add_argument("--keep-going", action="store_true", help="do not stop when the proposer judges a run a success")
     p.add_argument("--nthread", type=integer(1), help="rollout threads (default: CPU count)")
+    add_planner_arguments(
+        p,
+        title="planner of every run (default: the task's; see docs/planners.md); MPPI's temperature is "
+        "--planner-temperature here (--temperature is the proposer's)",
+        renamed={"temperature": "planner_temperature"},
+    )
     p.set_defaults(func=run)
     return p
 
@@ -134,6 +142,7 @@ def _say(message: str) -> None:
 def _settings(args: argparse.Namespace, out_dir: Path):
     given = {field: getattr(args, dest) for dest, field in _SESSION_OPTIONS.items()}
     given["stop_on_success"] = False if args.keep_going else None
+    given["planner"] = planner_overrides(args) or None  # none given: the saved session's on --resume
     if args.resume and (out_dir / "session.json").is_file():
         settings = resume_settings(out_dir, given)
         if settings.task != args.task:

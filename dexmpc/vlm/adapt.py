@@ -49,9 +49,9 @@ import numpy as np
 from PIL import Image
 
 from dexmpc.cost.weights import ConfigError, CostConfig
-from dexmpc.models.scene import SceneOptions
+from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.planners.sampling import SamplingConfig
-from dexmpc.runtime.episode import run_task, to_jsonable
+from dexmpc.runtime.episode import planner_settings, run_task, to_jsonable
 from dexmpc.runtime.outputs import toml_value
 from dexmpc.runtime.spec import SEED_LIMIT, RunSpec
 from dexmpc.tasks.registry import get_task_class
@@ -135,6 +135,7 @@ class AdaptSettings:
     stop_on_success: bool = True
     nthread: int | None = None
     task_options: dict = field(default_factory=dict)
+    planner: dict = field(default_factory=dict)  # every run's planner settings over the task's (RunSpec.planner)
 
     # may differ on --resume; every other field must match the saved session
     RUNTIME = ("iterations", "pause_seconds", "max_total_tokens", "max_total_frames", "stop_on_success", "nthread")
@@ -164,6 +165,7 @@ class AdaptSettings:
             w, h = getattr(self, name)
             if not (16 <= w <= 4096 and 16 <= h <= 4096):
                 raise ConfigError(f"{name.replace('_', ' ')} must be between 16x16 and 4096x4096 (got {w}x{h})")
+        task_defaults(self)  # the planner settings: one line for a bad one, before any call
 
     def to_json(self) -> dict:
         return to_jsonable(asdict(self))
@@ -191,8 +193,13 @@ def session_options(settings: AdaptSettings) -> dict[str, Any]:
 
 
 def task_defaults(settings: AdaptSettings) -> tuple[CostConfig, SamplingConfig]:
-    """The task's default cost and planner for the session's options (rolling: per axis)."""
-    return get_task_class(settings.task).defaults_for(**session_options(settings))
+    """The task's default cost for the session's options (rolling: per axis) and the session's
+    planner config: the session's planner settings over the task's default; ConfigError (one
+    line) for bad ones."""
+    cls = get_task_class(settings.task)
+    cost, planner = cls.defaults_for(**session_options(settings))
+    model = build_scene(SceneOptions(**cls.scene_overrides)).model if settings.planner else None
+    return cost, planner_settings(planner, settings.planner, model)  # type: ignore[arg-type]
 
 
 # --- files ---------------------------------------------------------------------------------------
@@ -603,6 +610,7 @@ class Adaptation:
             record_from_s=max(0.0, s.run_seconds - s.video_seconds),
             nthread=s.nthread,
             task_options=dict(s.task_options),
+            planner=dict(s.planner),
         )
         result, log = run_task(spec)
         total = time.perf_counter() - start
@@ -762,7 +770,7 @@ def check_resume(saved: dict, settings: AdaptSettings, provider: Provider) -> No
     """ConfigError when the session on disk is not the one these settings describe."""
     if saved.get("format") != FORMAT_VERSION:
         raise ConfigError(f"the session was written by another format version ({saved.get('format')})")
-    old = saved.get("settings", {})
+    old = {"planner": {}, **saved.get("settings", {})}  # a session from before planner settings: the task's
     new = settings.to_json()
     diffs = [
         f"{k} ({old.get(k)!r} there, {new[k]!r} now)"
