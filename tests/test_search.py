@@ -125,7 +125,8 @@ def test_space_components_and_apply():
         ("[weights.in_hand]\nvalues = [1]\n[weights.in_hand_y]\nvalues = [2]\n", "both set in_hand"),
         ("[weights.in_hand_yx]\nvalues = [1]\n", "unknown weight"),
         ("task = 'flipping'\n[weights.orientation]\nvalues = [1]\n", "not 'rolling'"),
-        ("weights = 3\n", "no weights to vary"),
+        ("weights = 3\n", "weights: must be tables of axes"),
+        ("description = 'weights and planner axes missing'\n", "nothing to vary"),
         ("[weights.orientation]\nvalues = [1\n", "not valid TOML"),
     ],
 )
