@@ -2,6 +2,7 @@
 
     dexmpc eval [--tasks rolling,flipping,flipping_arm,catching] [--duration 600] [--seeds 0 | 0-4 | 0,2,5]
                 [--out DIR] [--workers N] [--weights TASK=FILE ...] [--throws 100]
+                [--planner ps|mppi|cem] [planner settings]
 
 Outputs in --out (see dexmpc.runtime.evaluate): results.json, eval.json, results.md and PNG plots; with
 more than one seed also summary.json (each metric's mean and 95 % interval over the seeds).
