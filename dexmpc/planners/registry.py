@@ -73,6 +73,17 @@ def parameters(name: str) -> list[str]:
     return [f for f in config_type(name).model_fields if f != "name"]
 
 
+def numeric_parameters() -> dict[str, bool]:
+    """{parameter: whether it is an integer} of every planner's numeric parameters (an int or a
+    float, optional or not; not a bool, a tuple or a name)."""
+    out: dict[str, bool] = {}
+    for cls in CONFIGS.values():
+        for key, field in cls.model_fields.items():
+            if field.annotation is int or field.annotation in (float, float | None):
+                out[key] = field.annotation is int
+    return out
+
+
 def build_planner(
     config: SamplingConfig, backend: RolloutBackend, ctrl_low: np.ndarray, ctrl_high: np.ndarray, seed: int = 0
 ) -> SamplingPlanner:

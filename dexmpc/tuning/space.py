@@ -52,7 +52,7 @@ from dexmpc.cost.weights import (
     read_toml,
     validation_message,
 )
-from dexmpc.planners.registry import PlannerError, config_type, planner_config, planner_names
+from dexmpc.planners.registry import PlannerError, numeric_parameters, planner_config
 from dexmpc.planners.sampling import SamplingConfig
 
 VECTOR_TERMS = tuple(n for n, f in Weights.model_fields.items() if isinstance(f.default, tuple))
@@ -62,15 +62,6 @@ TOP_KEYS = ("task", "description", "weights", "planner")
 SCALES = ("linear", "log")
 PLANNER_PREFIX = "planner."  # a planner axis's name: planner.PARAMETER
 
-
-def numeric_planner_parameters() -> dict[str, bool]:
-    """{parameter: is it an integer} of every planner's numeric parameters (the ones an axis can vary)."""
-    out: dict[str, bool] = {}
-    for name in planner_names():
-        for key, field in config_type(name).model_fields.items():
-            if field.annotation is int or field.annotation in (float, float | None):
-                out[key] = field.annotation is int
-    return out
 
 
 def parse_axis_name(name: str) -> tuple[str, tuple[int, ...] | None]:
@@ -209,7 +200,7 @@ def _parse_axis(name: str, table: object, base: CostConfig) -> Axis:
 
 
 def _parse_planner_axis(name: str, table: object) -> Axis:
-    numeric = numeric_planner_parameters()
+    numeric = numeric_parameters()
     if name not in numeric:
         raise ConfigError(
             f"planner.{name}: not a numeric planner parameter; valid: {', '.join(numeric)} (docs/planners.md)"
