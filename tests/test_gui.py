@@ -213,7 +213,7 @@ def test_log_controls_span_their_bounds():
 def test_every_weight_typed_by_a_websocket_client_reaches_the_planner():
     from dexmpc.gui.bench import bench_gui
 
-    result = bench_gui("rolling", seconds=1.5, nthread=1)
+    result = bench_gui("rolling", seconds=1.5, nthread=1, options={"axis": "-y"})
     assert result["weight_changes_sent"] >= 2 and result["weight_changes_used"] == result["weight_changes_sent"]
 
 

@@ -22,8 +22,8 @@ pytestmark = pytest.mark.skipif(
 )
 
 from PIL import Image  # noqa: E402
-from selenium.webdriver.common.by import By  # noqa: E402
 from selenium.common.exceptions import TimeoutException  # noqa: E402
+from selenium.webdriver.common.by import By  # noqa: E402
 from selenium.webdriver.common.keys import Keys  # noqa: E402
 
 from dexmpc.gui.app import GuiSession  # noqa: E402

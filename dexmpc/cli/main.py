@@ -73,7 +73,7 @@ from dexmpc.runtime.outputs import check_output_path, interrupts_held, write_jso
 from dexmpc.runtime.spec import RunSpec
 from dexmpc.sensing.markers import MarkerNoise
 from dexmpc.tasks.base import TaskError
-from dexmpc.tasks.registry import task_names
+from dexmpc.tasks.registry import REFERENCE_TASK, task_names
 from dexmpc.tasks.registry import task_options as accepted_task_options
 from dexmpc.text import one_line
 
@@ -290,7 +290,9 @@ def build_parser() -> argparse.ArgumentParser:
         ),
         allow_abbrev=False,
     )
-    gui.add_argument("--task", choices=task_names(), default="rolling", help="the task (default: rolling)")
+    gui.add_argument(
+        "--task", choices=task_names(), default=REFERENCE_TASK[0], help=f"the task (default: {REFERENCE_TASK[0]})"
+    )
     gui.add_argument("--duration", type=duration_seconds, default=20.0, help="seconds of each run (default: 20)")
     gui.add_argument("--nthread", type=integer(1), help="rollout threads (default: CPU count)")
     gui.add_argument("--json", metavar="PATH", help="write the results as JSON")
@@ -518,9 +520,10 @@ def _cmd_bench_gui(args: argparse.Namespace) -> int:
         from dexmpc.gui.bench import bench_gui
     except ImportError as exc:  # viser missing: the gui extra
         raise ConfigError(f"the GUI needs viser: pip install 'dexmpc[gui]' ({exc})") from None
+    options = REFERENCE_TASK[1] if args.task == REFERENCE_TASK[0] else {}
     with _status(Console(stderr=True), "benchmarking the GUI") as status:
         result = {"machine": machine_info(args.nthread or os.cpu_count() or 1),
-                  **bench_gui(args.task, args.duration, args.nthread, on_progress=status)}  # fmt: skip
+                  **bench_gui(args.task, args.duration, args.nthread, options, on_progress=status)}  # fmt: skip
     table = Table(title=f"GUI, {args.task} in real time, {args.duration:g} s", show_header=False)
     table.add_column("measure")
     table.add_column("value", justify="right")

@@ -50,8 +50,8 @@ class Objective:
         return self._terms[0]
 
     def in_use_since(self, cost: CostConfig) -> float | None:
-        """perf_counter() when `cost` (a set given to set_cost) was first evaluated; None if the
-        set evaluated last is another."""
+        """perf_counter() when `cost` (a set given to set_cost) was first used to cost candidates
+        (a call, not a term breakdown); None if the set used last is another."""
         terms, since = self._evaluated
         return since if terms is not None and terms[0] is cost else None
 
@@ -61,10 +61,10 @@ class Objective:
 
     def term_costs(self, sensordata: np.ndarray) -> dict[str, np.ndarray]:
         """Per-term running cost, each shaped like sensordata without its last axis."""
-        terms = self._terms  # one read: a concurrent set_cost applies from the next call
+        return self._term_costs(sensordata, self._terms)  # one read: a concurrent set_cost applies from the next call
+
+    def _term_costs(self, sensordata: np.ndarray, terms: tuple) -> dict[str, np.ndarray]:
         _cost, norms, weights = terms
-        if terms is not self._evaluated[0]:  # when a new set was first used (the GUI's latency bench)
-            self._evaluated = (terms, time.perf_counter())
         res = residuals(self.scene, sensordata, self.targets)
         shape = sensordata.shape[:-1]
         out: dict[str, np.ndarray] = {}
@@ -94,5 +94,7 @@ class Objective:
 
     def __call__(self, sensordata: np.ndarray) -> np.ndarray:
         """Total return J per trajectory: sensordata (K, T, ns) -> (K,)."""
-        terms = self.term_costs(sensordata)
-        return sum(terms.values()).sum(axis=-1)
+        terms = self._terms
+        if terms is not self._evaluated[0]:  # a planner's first evaluation with a new set (its latency)
+            self._evaluated = (terms, time.perf_counter())
+        return sum(self._term_costs(sensordata, terms).values()).sum(axis=-1)

@@ -52,13 +52,15 @@ def planner_rate_without_gui(spec: RunSpec, seconds: float) -> float:
     return float(iterations[round(SETTLE_S * CONTROL_HZ) :].sum() / seconds)
 
 
-def bench_gui(task: str = "rolling", seconds: float = 20.0, nthread: int | None = None,
+def bench_gui(task: str, seconds: float = 20.0, nthread: int | None = None, options: dict | None = None,
               on_progress: Callable[[str], None] | None = None) -> dict:  # fmt: skip
-    """The three measurements (see the module's doc) as a JSON-ready dict."""
+    """The three measurements (see the module's doc) on `task` with its `options` (its `axis`
+    among them) as a JSON-ready dict."""
     from dexmpc.gui.app import GuiSession
 
     say = on_progress or (lambda _: None)
-    spec = RunSpec(task, realtime=True, nthread=nthread)
+    options = dict(options or {})
+    spec = RunSpec(task, axis=options.pop("axis", None), task_options=options, realtime=True, nthread=nthread)
     say("planner without the GUI")
     base = planner_rate_without_gui(spec, seconds)
     say("planner with the GUI and a client")
