@@ -230,3 +230,19 @@ def test_record_writes_an_mp4_of_the_next_seconds(session, tmp_path):
 def test_a_recording_to_a_missing_folder_is_refused(session, tmp_path):
     with pytest.raises(ConfigError):
         session.record(1.0, tmp_path / "missing" / "clip.mp4")
+
+
+def test_the_planner_controls_are_the_planners_numeric_parameters():
+    from dexmpc.gui.controls import planner_controls
+    from dexmpc.planners.registry import planner_config
+
+    names = [c.name for c in planner_controls(planner_config({"name": "cem"}))]
+    assert names == ["order", "num_knots", "num_samples", "horizon", "sigma", "noise_correlation", "num_elites",
+                     "std_min", "smoothing"]  # fmt: skip
+
+
+def test_an_integer_control_refuses_a_fraction():
+    from dexmpc.gui.controls import Control
+
+    with pytest.raises(ConfigError, match=r"num_samples: 2\.5 is not a whole number"):
+        Control("num_samples", 1, 4096, True, integer=True).check(2.5)

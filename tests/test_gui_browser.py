@@ -26,6 +26,7 @@ from selenium.common.exceptions import TimeoutException  # noqa: E402
 from selenium.webdriver.common.by import By  # noqa: E402
 from selenium.webdriver.common.keys import Keys  # noqa: E402
 
+from dexmpc.cost.weights import load_cost_config  # noqa: E402
 from dexmpc.gui.app import GuiSession  # noqa: E402
 from dexmpc.runtime.spec import RunSpec  # noqa: E402
 
@@ -105,3 +106,16 @@ def test_a_weight_typed_in_the_browser_reaches_the_planner(browser, session) -> 
     field.send_keys(Keys.CONTROL, "a")
     field.send_keys("77", Keys.ENTER)
     _wait_for(lambda: session.task.objective.cost.weights.orientation == 77.0, "the weight in the planner")
+
+
+def test_save_weights_clicked_in_the_browser_writes_a_file_that_loads(browser, session, tmp_path) -> None:
+    path = tmp_path / "saved.toml"
+    # viser's text field is the first input after its label (it has no id the label names)
+    field = browser.find_element(By.XPATH, "(//label[normalize-space(text())='File']/following::*"
+                                           "[self::input or self::textarea])[1]")  # fmt: skip
+    field.send_keys(Keys.CONTROL, "a")
+    field.send_keys(str(path), Keys.ENTER)
+    _wait_for(lambda: session._save_path.value == str(path), "the file name in the session")
+    browser.find_element(By.XPATH, "//button[normalize-space()='Save weights']").click()
+    _wait_for(path.exists, "the saved file")
+    assert load_cost_config(path, session.task.cost).weights == session.task.cost.weights

@@ -12,6 +12,7 @@ import sys
 
 from dexmpc.cli import EXIT_FAILED, EXIT_INTERRUPTED, PROG
 from dexmpc.cli.argtypes import integer, lookahead, seed
+from dexmpc.cli.planner_args import add_planner_arguments, planner_overrides
 from dexmpc.cli.plant_args import add_plant_arguments, plant_options
 from dexmpc.cost.weights import ConfigError
 from dexmpc.runtime.spec import RunSpec
@@ -42,6 +43,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         help="plan from the estimate predicted ahead by S seconds with the plan in flight, or auto",
     )  # fmt: skip
     add_plant_arguments(gui)
+    add_planner_arguments(gui)
     gui.set_defaults(func=run)
     return gui
 
@@ -52,7 +54,8 @@ def run(args: argparse.Namespace) -> int:
     except ImportError as exc:  # viser missing: the gui extra
         raise ConfigError(f"the GUI needs viser: pip install 'dexmpc[gui]' ({exc})") from None
     spec = RunSpec(args.task, axis=args.axis, seed=args.seed, weights_path=args.weights, realtime=True,
-                   nthread=args.nthread, lookahead=args.lookahead, **plant_options(args))  # fmt: skip
+                   nthread=args.nthread, lookahead=args.lookahead, planner=planner_overrides(args),
+                   **plant_options(args))  # fmt: skip
     session = GuiSession(spec, host=args.host, port=args.port).start()
     print(f"{PROG}: serving {args.task} on {session.url} (Ctrl-C to stop)", file=sys.stderr)
     try:

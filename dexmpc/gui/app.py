@@ -146,7 +146,7 @@ class GuiSession:
         terms = loop.log.term_costs[-1] if loop.log.term_costs else {}
         plan_s = loop.plan_times[-1] if loop.plan_times else 0.0
         iterations = loop.steps["iterations"][-1] if loop.steps["iterations"] else 0.0
-        self.plots.add(now, terms, plan_s, iterations)
+        self.plots.add(now, terms, plan_s, iterations, self.real_time_factor())
         recording = self.recording
         if recording is not None and not recording.full:
             recording.add(now, plant.data.qpos)

@@ -16,6 +16,7 @@ from typing import get_args
 from pydantic.fields import FieldInfo
 
 from dexmpc.cost.weights import TERM_NAMES, ConfigError, CostConfig, cost_config_from_dict
+from dexmpc.planners.registry import numeric_parameters
 from dexmpc.planners.sampling import SamplingConfig
 from dexmpc.tuning.space import COMPONENTS, VECTOR_TERMS, Axis, SearchSpace, default_space_path, load_space
 
@@ -140,13 +141,13 @@ def _limits(field: FieldInfo) -> tuple[float, float]:
 
 def planner_controls(config: SamplingConfig) -> list[Control]:
     """A control per numeric parameter of `config`'s planner, with the config's bounds."""
+    numeric = numeric_parameters()  # {name: whether it is an integer}
     controls = []
     for name, field in type(config).model_fields.items():
-        kinds = {field.annotation} | set(get_args(field.annotation))
-        if name in NO_PLANNER_CONTROL or bool in kinds or not kinds & {int, float}:
+        if name not in numeric or name in NO_PLANNER_CONTROL:
             continue
         low, high = _limits(field)
         log = low > 0 and high / low >= LOG_RATIO
-        integer = int in kinds
-        controls.append(Control(name, low, high, log, integer=integer, optional=type(None) in kinds))
+        optional = type(None) in get_args(field.annotation)
+        controls.append(Control(name, low, high, log, integer=numeric[name], optional=optional))
     return controls

@@ -18,7 +18,7 @@ HISTORY_S = 10.0  # seconds of history shown
 HISTORY_STEPS = 300  # samples kept: HISTORY_S at the 30 Hz control rate
 PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#000000")
 TOTAL = "total"
-TIMING_SERIES = ("plan ms", "iterations / step")
+TIMING_SERIES = ("plan ms", "iterations / step", "real-time factor")
 
 
 def _series(labels: tuple[str, ...], x_label: str) -> tuple:
@@ -34,8 +34,8 @@ class LivePlots:
 
     def __init__(self, gui: object) -> None:
         self.cost_labels = (*TERM_NAMES, TOTAL)
-        self._samples: collections.deque[tuple[float, tuple[float, ...], float, float]] = collections.deque(
-            maxlen=HISTORY_STEPS
+        self._samples: collections.deque[tuple[float, tuple[float, ...], float, float, float]] = (
+            collections.deque(maxlen=HISTORY_STEPS)
         )
         empty = np.zeros(0)
         self.cost = gui.add_uplot(
@@ -54,10 +54,11 @@ class LivePlots:
             (empty,) * (1 + len(TIMING_SERIES)), _series(TIMING_SERIES, "t (s)"), title="planner", aspect=1.8
         )
 
-    def add(self, time: float, terms: dict[str, float], plan_s: float, iterations: float) -> None:
-        """One control step's sample: its cost breakdown, the newest plan's time, iterations since the last."""
+    def add(self, time: float, terms: dict[str, float], plan_s: float, iterations: float, rtf: float) -> None:
+        """One control step's sample: its cost breakdown, the newest plan's time, iterations since
+        the last step, the real-time factor."""
         values = tuple(float(terms.get(name, 0.0)) for name in TERM_NAMES)
-        self._samples.append((time, values, 1e3 * plan_s, iterations))
+        self._samples.append((time, values, 1e3 * plan_s, iterations, rtf))
 
     def clear(self) -> None:
         self._samples.clear()
@@ -69,7 +70,7 @@ class LivePlots:
             times = np.array([s[0] for s in samples])
             terms = np.array([s[1] for s in samples])
             self.cost.data = (times, *terms.T, terms.sum(axis=1))
-            self.timing.data = (times, np.array([s[2] for s in samples]), np.array([s[3] for s in samples]))
+            self.timing.data = (times, *np.array([s[2:] for s in samples]).T)
         if horizon_terms:
             steps = len(next(iter(horizon_terms.values())))
             per_step = np.array([horizon_terms.get(name, np.zeros(steps)) for name in TERM_NAMES])
