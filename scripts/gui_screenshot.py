@@ -1,5 +1,5 @@
 """Make the README's GUI screenshot (docs/images/gui.png) in headless Chromium, as the browser tests
-drive it: rolling -y in real time, the page at 1280x860 after the plots have filled.
+drive it: rolling -y in real time, the page at 1280x1000 after the plots have filled.
 Usage: python scripts/gui_screenshot.py [OUT.png]   (needs Debian's chromium and chromium-driver)"""
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ if __name__ == "__main__":
     options = Options()
     options.binary_location = shutil.which("chromium") or shutil.which("chromium-browser")
     for flag in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--use-angle=swiftshader",
-                 "--enable-unsafe-swiftshader", "--window-size=1280,860"):
+                 "--enable-unsafe-swiftshader", "--window-size=1280,1000"):
         options.add_argument(flag)
     driver = webdriver.Chrome(service=Service(shutil.which("chromedriver")), options=options)
     try:

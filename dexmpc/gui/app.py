@@ -236,21 +236,21 @@ class GuiSession:
             gui.add_button("Step").on_click(lambda _: self.step())
             gui.add_button("Reset").on_click(lambda _: self.request_reset())
             gui.add_button("Re-place the ball").on_click(lambda _: self.request_replace_ball())
-            self._scenario_box = gui.add_folder("scenario")
+            self._scenario_box = gui.add_folder("scenario", visible=False)  # shown for a task with actions
             self._status = gui.add_markdown("")
-        with gui.add_folder("Record"):
-            self._record_seconds = gui.add_number("seconds", 10.0, min=0.1, max=120.0, step=0.1)
-            self._record_path = gui.add_text("video file", "gui_recording.mp4")
-            gui.add_button("Record").on_click(lambda _: self._record_clicked())
-        with gui.add_folder("Readouts"):
-            self._readouts = gui.add_markdown("")
         with gui.add_folder("Plots"):
             self.plots = LivePlots(gui)
+        with gui.add_folder("Readouts"):
+            self._readouts = gui.add_markdown("")
         self._weights_box = gui.add_folder("Cost weights")
         with self._weights_box:
             self._save_path = gui.add_text("File", "gui_weights.toml")
             gui.add_button("Save weights").on_click(lambda _: self._save_clicked())
         self._planner_box = gui.add_folder("Planner")
+        with gui.add_folder("Record", expand_by_default=False):
+            self._record_seconds = gui.add_number("seconds", 10.0, min=0.1, max=120.0, step=0.1)
+            self._record_path = gui.add_text("video file", "gui_recording.mp4")
+            gui.add_button("Record").on_click(lambda _: self._record_clicked())
         self._camera_on_hand()
 
     def _camera_on_hand(self) -> None:
@@ -276,6 +276,7 @@ class GuiSession:
                 choice = gui.add_dropdown(option, tuple(map(str, choices)), initial_value=current)
                 choice.on_update(lambda _, o=option, c=choice: self.select_task_option(o, c.value))
                 self._run_handles.append(choice)
+        self._scenario_box.visible = bool(self.task.scenario_actions)
         with self._scenario_box:
             for action in self.task.scenario_actions:
                 button = gui.add_button(action.capitalize())

@@ -38,20 +38,29 @@ class LivePlots:
             collections.deque(maxlen=HISTORY_STEPS)
         )
         empty = np.zeros(0)
+        from viser import uplot
+
+        seconds = {"x": uplot.Scale(time=False)}  # the x axis in seconds, not dates
         self.cost = gui.add_uplot(
             (empty,) * (1 + len(self.cost_labels)),
             _series(self.cost_labels, "t (s)"),
             title=f"cost terms, last {HISTORY_S:g} s",
+            scales=seconds,
             aspect=1.4,
         )
         self.horizon = gui.add_uplot(
             (empty,) * (1 + len(self.cost_labels)),
             _series(self.cost_labels, "ahead (s)"),
             title="cost terms over the plan's horizon",
+            scales=seconds,
             aspect=1.4,
         )
         self.timing = gui.add_uplot(
-            (empty,) * (1 + len(TIMING_SERIES)), _series(TIMING_SERIES, "t (s)"), title="planner", aspect=1.8
+            (empty,) * (1 + len(TIMING_SERIES)),
+            _series(TIMING_SERIES, "t (s)"),
+            title="planner",
+            scales=seconds,
+            aspect=1.8,
         )
 
     def add(self, time: float, terms: dict[str, float], plan_s: float, iterations: float, rtf: float) -> None:

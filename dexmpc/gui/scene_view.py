@@ -1,7 +1,8 @@
 """The plant's geoms in a viser scene, drawn as a few batched meshes.
 
 Every visible geom is an instance of one unit shape (box, sphere, cylinder; a capsule is a cylinder
-and two spheres; a mesh geom is an instance of its own mesh), scaled to its size. A live update sends
+and two spheres; a mesh geom is an instance of its own mesh), scaled to its size, in a batch of
+its shape and colour. A live update sends
 each batch's instance poses as one message, and only for the batches that moved: a frame costs a
 handful of messages however many bodies the hand has, which keeps the GUI's thread off the GIL the
 real-time planner needs.
@@ -32,20 +33,29 @@ def _unit_shapes() -> dict[str, tuple[np.ndarray, np.ndarray]]:
 
 @dataclass
 class _Batch:
-    """Instances of one shape: the geom each follows, its offset along the geom's z axis, its scale."""
+    """Instances of one shape and colour: the geom each follows, its offset along the geom's z axis,
+    its scale."""
 
     vertices: np.ndarray
     faces: np.ndarray
+    color: tuple[int, int, int]
     geoms: list[int] = field(default_factory=list)
     offsets: list[float] = field(default_factory=list)
     scales: list[tuple[float, float, float]] = field(default_factory=list)
-    colors: list[tuple[int, int, int]] = field(default_factory=list)
 
-    def add(self, geom: int, scale: tuple, color: tuple[int, int, int], offset: float = 0.0) -> None:
+    def coloured_mesh(self) -> object:
+        """The unit shape as a trimesh in the batch's colour (viser's client takes a batch's colour
+        from its mesh's vertex colours)."""
+        import trimesh
+
+        rgba = np.array([*self.color, 255], dtype=np.uint8)
+        return trimesh.Trimesh(self.vertices, self.faces, vertex_colors=np.tile(rgba, (len(self.vertices), 1)),
+                               process=False)  # fmt: skip
+
+    def add(self, geom: int, scale: tuple, offset: float = 0.0) -> None:
         self.geoms.append(geom)
         self.offsets.append(offset)
         self.scales.append(scale)
-        self.colors.append(color)
 
 
 def _rgb(rgba: np.ndarray) -> tuple[int, int, int]:
@@ -53,8 +63,23 @@ def _rgb(rgba: np.ndarray) -> tuple[int, int, int]:
 
 
 def _batches(model: mujoco.MjModel) -> dict[str, _Batch]:
+    """The visible geoms grouped by shape and colour (viser's client draws a batch in one colour)."""
     units = _unit_shapes()
-    batches = {name: _Batch(*shape) for name, shape in units.items()}
+    batches: dict[str, _Batch] = {}
+
+    def add(shape: str, geom: int, scale: tuple, color: tuple[int, int, int], offset: float = 0.0) -> None:
+        key = f"{shape}_{color[0]}_{color[1]}_{color[2]}"
+        if key not in batches:
+            if shape in units:
+                batches[key] = _Batch(*units[shape], color)
+            else:  # a mesh: its own vertices
+                mesh = int(model.geom_dataid[geom])
+                v0, nv = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
+                f0, nf = model.mesh_faceadr[mesh], model.mesh_facenum[mesh]
+                vertices, faces = model.mesh_vert[v0 : v0 + nv], model.mesh_face[f0 : f0 + nf]
+                batches[key] = _Batch(vertices.astype(np.float32), faces.astype(np.uint32), color)
+        batches[key].add(geom, scale, offset)
+
     g = mujoco.mjtGeom
     for i in range(model.ngeom):
         if model.geom_rgba[i, 3] == 0:
@@ -62,30 +87,21 @@ def _batches(model: mujoco.MjModel) -> dict[str, _Batch]:
         kind, size, color = int(model.geom_type[i]), model.geom_size[i], _rgb(model.geom_rgba[i])
         if kind == g.mjGEOM_PLANE:
             w = [s if s > 0 else PLANE_SIZE for s in size[:2]]
-            batches["box"].add(i, (2 * w[0], 2 * w[1], PLANE_THICKNESS), color)
+            add("box", i, (2 * w[0], 2 * w[1], PLANE_THICKNESS), color)
         elif kind == g.mjGEOM_BOX:
-            batches["box"].add(i, tuple(2 * size), color)
+            add("box", i, tuple(2 * size), color)
         elif kind == g.mjGEOM_SPHERE:
-            batches["sphere"].add(i, (size[0],) * 3, color)
+            add("sphere", i, (size[0],) * 3, color)
         elif kind == g.mjGEOM_ELLIPSOID:
-            batches["sphere"].add(i, tuple(size), color)
-        elif kind == g.mjGEOM_CYLINDER:
-            batches["cylinder"].add(i, (size[0], size[0], 2 * size[1]), color)
-        elif kind == g.mjGEOM_CAPSULE:
-            batches["cylinder"].add(i, (size[0], size[0], 2 * size[1]), color)
-            for end in (-1.0, 1.0):
-                batches["sphere"].add(i, (size[0],) * 3, color, offset=end * size[1])
+            add("sphere", i, tuple(size), color)
+        elif kind in (g.mjGEOM_CYLINDER, g.mjGEOM_CAPSULE):
+            add("cylinder", i, (size[0], size[0], 2 * size[1]), color)
+            if kind == g.mjGEOM_CAPSULE:
+                for end in (-1.0, 1.0):
+                    add("sphere", i, (size[0],) * 3, color, offset=end * size[1])
         elif kind == g.mjGEOM_MESH:
-            mesh = int(model.geom_dataid[i])
-            key = f"mesh{mesh}"
-            if key not in batches:
-                v0, nv = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
-                f0, nf = model.mesh_faceadr[mesh], model.mesh_facenum[mesh]
-                batches[key] = _Batch(
-                    model.mesh_vert[v0 : v0 + nv].astype(np.float32), model.mesh_face[f0 : f0 + nf].astype(np.uint32)
-                )
-            batches[key].add(i, (1.0, 1.0, 1.0), color)
-    return {name: batch for name, batch in batches.items() if batch.geoms}
+            add(f"mesh{int(model.geom_dataid[i])}", i, (1.0, 1.0, 1.0), color)
+    return batches
 
 
 def geom_poses(data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
@@ -113,14 +129,12 @@ class SceneView:
         mujoco.mj_forward(model, data)
         for name, batch in self._batches.items():
             positions, wxyzs = self._instances(batch, *geom_poses(data))
-            self._handles[name] = scene.add_batched_meshes_simple(
+            self._handles[name] = scene.add_batched_meshes_trimesh(
                 f"{prefix}/{name}",
-                batch.vertices,
-                batch.faces,
+                batch.coloured_mesh(),
                 batched_wxyzs=wxyzs,
                 batched_positions=positions,
                 batched_scales=np.asarray(batch.scales, dtype=np.float32),
-                batched_colors=np.asarray(batch.colors, dtype=np.uint8),
                 lod="off",
             )
             self._sent[name] = (positions, wxyzs)
