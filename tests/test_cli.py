@@ -12,12 +12,11 @@ from pathlib import Path
 import pytest
 from conftest import one_error_line
 
-from dexmpc.cli.argtypes import field_limits
 from dexmpc.cli.main import UsageError, _join_dashed_values, build_parser, main
 from dexmpc.cli.planner_args import PLANNER_FLAGS
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.scene import build_scene
-from dexmpc.planners.registry import parameter_field
+from dexmpc.planners.registry import field_limits, parameter_field
 from dexmpc.runtime.closed_loop import ClosedLoop
 from dexmpc.runtime.episode import run_task
 from dexmpc.runtime.spec import RunSpec

@@ -207,36 +207,28 @@ def test_a_bad_lookahead_is_refused(value):
         check_lookahead(value)
 
 
-def test_a_replaced_planner_with_the_same_spline_keeps_the_plan_in_flight(scene):
+@pytest.fixture
+def rolled(scene):
+    """A rolling loop (one rollout thread) that has run 0.2 s of lock-step."""
     task = RollingTask(scene)
     loop = ClosedLoop(task, task.planner_defaults, nthread=1)
-    try:
-        loop.run_lockstep(0.2)
-        plan = loop.planner.nominal
-        loop.replace_planner(planner_config({"name": "mppi", "num_samples": 16}, task.planner_defaults))
-        assert loop.planner.config.name == "mppi" and loop.planner.nominal is plan
-    finally:
-        loop.close()
+    loop.run_lockstep(0.2)
+    yield loop
+    loop.close()
 
 
-def test_a_replaced_planner_with_other_knots_holds_the_action_being_sent(scene):
-    task = RollingTask(scene)
-    loop = ClosedLoop(task, task.planner_defaults, nthread=1)
-    try:
-        loop.run_lockstep(0.2)
-        now = loop.plant.time
-        sent = loop.planner.action(now)
-        loop.replace_planner(planner_config({"num_knots": 3}, task.planner_defaults))
-        np.testing.assert_allclose(loop.planner.knots, np.tile(sent, (3, 1)))
-    finally:
-        loop.close()
+def test_a_replaced_planner_with_the_same_spline_keeps_the_plan_in_flight(rolled):
+    plan = rolled.planner.nominal
+    rolled.replace_planner(planner_config({"name": "mppi", "num_samples": 16}, rolled.task.planner_defaults))
+    assert rolled.planner.config.name == "mppi" and rolled.planner.nominal is plan
 
 
-def test_a_scenario_action_on_a_task_without_it_is_refused(scene):
-    task = RollingTask(scene)
-    loop = ClosedLoop(task, task.planner_defaults, nthread=1)
-    try:
-        with pytest.raises(TaskError, match="no scenario action 'throw'"):
-            loop.scenario_action("throw")
-    finally:
-        loop.close()
+def test_a_replaced_planner_with_other_knots_holds_the_action_being_sent(rolled):
+    sent = rolled.planner.action(rolled.plant.time)
+    rolled.replace_planner(planner_config({"num_knots": 3}, rolled.task.planner_defaults))
+    np.testing.assert_allclose(rolled.planner.knots, np.tile(sent, (3, 1)))
+
+
+def test_a_scenario_action_on_a_task_without_it_is_refused(rolled):
+    with pytest.raises(TaskError, match="no scenario action 'throw'"):
+        rolled.scenario_action("throw")

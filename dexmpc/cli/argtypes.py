@@ -8,6 +8,7 @@ from collections.abc import Callable
 
 from pydantic.fields import FieldInfo
 
+from dexmpc.planners.registry import field_limits
 from dexmpc.runtime.spec import MAX_DURATION_S, SEED_LIMIT
 
 
@@ -47,17 +48,6 @@ def integer(low: int, high: int | None = None) -> Callable[[str], int]:
         return value
 
     return parse
-
-
-def field_limits(field: FieldInfo) -> dict[str, float]:
-    """A pydantic field's numeric limits from its Field(ge=, gt=, le=, lt=), e.g. {"ge": 0, "lt": 1}."""
-    limits: dict[str, float] = {}
-    for constraint in field.metadata:
-        for key in ("ge", "gt", "le", "lt"):
-            value = getattr(constraint, key, None)
-            if value is not None:
-                limits[key] = value
-    return limits
 
 
 def interval(

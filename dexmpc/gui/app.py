@@ -24,15 +24,22 @@ import mujoco
 import numpy as np
 
 from dexmpc.cost.weights import TERM_NAMES, ConfigError, CostConfig
-from dexmpc.gui.controls import Control, planner_controls, weight_controls, weight_value, with_weight
+from dexmpc.gui.controls import (
+    SLIDER_STEPS,
+    Control,
+    planner_controls,
+    weight_controls,
+    weight_value,
+    with_weight,
+)
 from dexmpc.gui.plots import LivePlots
 from dexmpc.gui.recording import Recording
 from dexmpc.gui.scene_view import SceneView, geom_poses
 from dexmpc.planners.registry import PlannerError, planner_config, planner_names
 from dexmpc.planners.sampling import SamplingConfig
 from dexmpc.plants.base import ScenarioUnavailable
-from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop
-from dexmpc.runtime.episode import prepare
+from dexmpc.runtime.closed_loop import CONTROL_HZ
+from dexmpc.runtime.episode import closed_loop, prepare
 from dexmpc.runtime.outputs import toml_value, write_text_atomic
 from dexmpc.runtime.spec import RunSpec
 from dexmpc.tasks.base import EpisodeLog, TaskError
@@ -42,7 +49,6 @@ from dexmpc.text import one_line
 VIEW_HZ = 30.0  # the 3D view's update rate, at most
 READOUT_EVERY = 6  # view updates per readout and plot refresh (5 Hz)
 METRICS_EVERY_S = 1.0  # the task's metrics so far, recomputed this often
-SLIDER_STEPS = 1000  # slider resolution over its range
 RTF_WINDOW = 30  # control steps the real-time factor is measured over (1 s)
 HOLD_POLL_S = 0.02  # a paused loop looks for a step or a request this often
 
@@ -78,6 +84,14 @@ def check_bindable(host: str, port: int) -> None:
             if exc.errno == errno.EADDRINUSE:
                 raise ConfigError(f"--port {port}: already in use on {host}; choose another") from None
             raise ConfigError(f"cannot serve on {host}:{port}: {exc.strerror or exc}") from None
+
+
+def _remove_controls(controls: dict[str, dict]) -> None:
+    """Take the page's elements of `controls` (name -> _add_control's handles) off the page."""
+    for handles in controls.values():
+        for key in ("slider", "number", "auto"):
+            if key in handles:
+                handles[key].remove()
 
 
 class GuiSession:
@@ -124,10 +138,7 @@ class GuiSession:
 
     def _load_run(self, spec: RunSpec) -> None:
         run = prepare(spec)
-        loop = ClosedLoop(
-            run.task, run.planner, seed=spec.seed, nthread=spec.nthread, plant=run.plant,
-            estimator=run.estimator, lookahead=spec.lookahead,
-        )  # fmt: skip
+        loop = closed_loop(run, spec)
         self.spec, self.run, self.task, self.loop = spec, run, run.task, loop
         self._pending_planner: SamplingConfig | None = None
         self._latest = (geom_poses(run.plant.data), self._hand_site(run.plant.data))  # swapped whole
@@ -288,10 +299,7 @@ class GuiSession:
         self._build_planner_controls()
 
     def _build_planner_controls(self) -> None:
-        for handles in getattr(self, "planner_handles", {}).values():
-            for key in ("slider", "number", "auto"):
-                if key in handles:
-                    handles[key].remove()
+        _remove_controls(getattr(self, "planner_handles", {}))
         config = self.loop.planner.config
         self.planner_params = planner_controls(config)
         with self._planner_box:
@@ -300,9 +308,7 @@ class GuiSession:
     def _remove_run_controls(self) -> None:
         for handle in self._run_handles:
             handle.remove()
-        for handles in self.weight_handles.values():
-            handles["slider"].remove()
-            handles["number"].remove()
+        _remove_controls(self.weight_handles)
 
     def _add_control(self, control: Control, value: float | None) -> dict:
         """A slider (log10 of the value on a log scale) and a typed value, kept in step; for an
@@ -343,7 +349,7 @@ class GuiSession:
             applied = self.set_weight(control, value) if control.term else self.set_planner(control, value)
             self._say("")
         except (ConfigError, PlannerError, ValueError) as exc:
-            applied = self.weight(control) if control.term else getattr(self.loop.planner.config, control.name)
+            applied = self.weight(control) if control.term else getattr(self.planner_settings, control.name)
             self._say(f"refused: {one_line(exc)}")
         handles["syncing"] = True
         try:

@@ -23,8 +23,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop
-from dexmpc.runtime.episode import prepare
+from dexmpc.runtime.closed_loop import CONTROL_HZ
+from dexmpc.runtime.episode import closed_loop, prepare
 from dexmpc.runtime.spec import RunSpec
 
 CHANGE_EVERY_S = 0.5  # the client types a weight this often
@@ -41,9 +41,7 @@ def _free_port() -> int:
 
 def planner_rate_without_gui(spec: RunSpec, seconds: float) -> float:
     """The planner's iterations per second in real time, no GUI."""
-    run = prepare(spec)
-    loop = ClosedLoop(run.task, run.planner, seed=spec.seed, nthread=spec.nthread, plant=run.plant,
-                      estimator=run.estimator)  # fmt: skip
+    loop = closed_loop(prepare(spec), spec)
     try:
         episode = loop.run_realtime(SETTLE_S + seconds)
     finally:

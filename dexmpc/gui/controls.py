@@ -16,7 +16,7 @@ from typing import get_args
 from pydantic.fields import FieldInfo
 
 from dexmpc.cost.weights import TERM_NAMES, ConfigError, CostConfig, cost_config_from_dict
-from dexmpc.planners.registry import numeric_parameters
+from dexmpc.planners.registry import field_limits, numeric_parameters
 from dexmpc.planners.sampling import SamplingConfig
 from dexmpc.tuning.space import COMPONENTS, VECTOR_TERMS, Axis, SearchSpace, default_space_path, load_space
 
@@ -129,8 +129,7 @@ def weight_controls(task: str, cost: CostConfig) -> list[Control]:
 
 def _limits(field: FieldInfo) -> tuple[float, float]:
     """A field's closed range for a slider: its ge/le, or just inside its gt/lt."""
-    keys = ("ge", "gt", "le", "lt")
-    bounds = {k: getattr(m, k) for m in field.metadata for k in keys if getattr(m, k, None) is not None}
+    bounds = field_limits(field)
     low, high = bounds.get("ge", bounds.get("gt")), bounds.get("le", bounds.get("lt"))
     if "lt" in bounds:
         high -= (high - low) / SLIDER_STEPS

@@ -48,6 +48,17 @@ def parameter_field(parameter: str) -> FieldInfo:
     return CONFIGS[owner].model_fields[parameter]
 
 
+def field_limits(field: FieldInfo) -> dict[str, float]:
+    """A pydantic field's numeric limits from its Field(ge=, gt=, le=, lt=), e.g. {"ge": 0, "lt": 1}."""
+    limits: dict[str, float] = {}
+    for constraint in field.metadata:
+        for key in ("ge", "gt", "le", "lt"):
+            value = getattr(constraint, key, None)
+            if value is not None:
+                limits[key] = value
+    return limits
+
+
 def planner_config(settings: Mapping, base: SamplingConfig | None = None) -> SamplingConfig:
     """The config `settings` (a [planner] table: `name` and parameters) make over `base`: the same
     planner keeps all of base's values, another planner only the shared sampling ones (K, T, S, O,

@@ -149,13 +149,6 @@ class SamplingPlanner(ABC):
             )
         self.reset_params()
 
-    def set_sigma(self, sigma: float) -> None:
-        """A new noise sigma from the next sample on (the GUI's slider); ValueError (one line)
-        outside the config's bounds. CEM's adapted std takes it as its start at its next reset."""
-        config = self.config.model_validate({**self.config.model_dump(), "sigma": sigma})
-        self.noise_scale = config.sigma * self.half_range
-        self.config = config
-
     # --- what an algorithm supplies -------------------------------------------------------------
 
     @abstractmethod

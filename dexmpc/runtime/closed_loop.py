@@ -23,7 +23,7 @@ from dexmpc.estimation.base import Estimate, Estimator
 from dexmpc.estimation.full_state import FullStateEstimator
 from dexmpc.planners.registry import build_planner
 from dexmpc.planners.rollout_backend import RolloutBackend
-from dexmpc.planners.sampling import SamplingConfig
+from dexmpc.planners.sampling import PlanResult, SamplingConfig
 from dexmpc.plants.base import Observation, Plant
 from dexmpc.plants.sim import MAX_PLANT_DIVERGENCES, PlantDiverged, SimPlant
 from dexmpc.tasks.base import EpisodeLog, Task
@@ -236,9 +236,13 @@ class ClosedLoop:
         self.task.update_targets(estimate.sensordata, estimate.time)
         for _ in range(self.planner.config.iterations):
             result = self.planner.iterate(estimate.state, estimate.time, self.task.objective)
-        terms = self.task.objective.term_costs(result.best_sensordata)
-        self.horizon_terms = terms
-        return {name: float(v.sum()) for name, v in terms.items()}
+        return self._breakdown(result)
+
+    def _breakdown(self, result: PlanResult) -> dict[str, float]:
+        """Each cost term of a plan's best candidate over its horizon: kept per step for live
+        plots (`horizon_terms`), returned summed (the step's log entry)."""
+        self.horizon_terms = self.task.objective.term_costs(result.best_sensordata)
+        return {name: float(v.sum()) for name, v in self.horizon_terms.items()}
 
     def run_lockstep(self, duration: float, on_step: StepCallback | None = None) -> EpisodeResult:
         """`iterations` planner iterations (the planner config's) per 1/30 s of simulated time."""
@@ -311,10 +315,9 @@ class ClosedLoop:
                         shared["plan"] = estimate
                         shared["plan_done"] = done
                         shared["iterations"] += 1
-                    terms = self.task.objective.term_costs(result.best_sensordata)
+                    breakdown = self._breakdown(result)
                     plan_times.append(wallclock.perf_counter() - t0)
-                    self.horizon_terms = terms
-                    breakdowns[0] = {name: float(v.sum()) for name, v in terms.items()}
+                    breakdowns[0] = breakdown
             except BaseException as exc:  # reported by the control loop, which stops
                 failure.append(exc)
                 stop.set()

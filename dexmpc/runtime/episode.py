@@ -32,7 +32,7 @@ from dexmpc.planners.registry import planner_config
 from dexmpc.planners.sampling import SamplingConfig
 from dexmpc.plants.sim import SimPlant
 from dexmpc.plants.twin import build_plant, perturb_model
-from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop
+from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop, StepRecorder
 from dexmpc.runtime.outputs import interrupts_held, to_jsonable
 from dexmpc.runtime.spec import DEFAULT_DURATION_S, RunSpec
 from dexmpc.tasks.base import EpisodeLog
@@ -155,6 +155,21 @@ class _Prepared:
     config: dict
     plant: SimPlant
     estimator: Any
+
+
+def closed_loop(run: _Prepared, spec: RunSpec, recorder: StepRecorder | None = None) -> ClosedLoop:
+    """The closed loop of a prepared run: its task, planner, plant and estimator, the spec's seed,
+    threads and lookahead."""
+    return ClosedLoop(
+        run.task,
+        run.planner,
+        seed=spec.seed,
+        nthread=spec.nthread,
+        plant=run.plant,
+        estimator=run.estimator,
+        recorder=recorder,
+        lookahead=spec.lookahead,
+    )
 
 
 def prepare(spec: RunSpec) -> _Prepared:
@@ -283,16 +298,7 @@ def run_task(spec: RunSpec, *, on_progress: ProgressCallback | None = None) -> t
         from dexmpc.calibration.log import LogRecorder  # deferred: calibration imports the runtime
 
         recorder = LogRecorder(run.scene, spec.feedback, log_header(run))
-    loop = ClosedLoop(
-        run.task,
-        run.planner,
-        seed=spec.seed,
-        nthread=spec.nthread,
-        plant=run.plant,
-        estimator=run.estimator,
-        recorder=recorder,
-        lookahead=spec.lookahead,
-    )
+    loop = closed_loop(run, spec, recorder)
     media = _Media(spec, run.plant.model, run.plant.data)  # what is seen is the plant
     duration = run.duration
 

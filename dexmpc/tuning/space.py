@@ -63,7 +63,6 @@ SCALES = ("linear", "log")
 PLANNER_PREFIX = "planner."  # a planner axis's name: planner.PARAMETER
 
 
-
 def parse_axis_name(name: str) -> tuple[str, tuple[int, ...] | None]:
     """``"in_hand_xy"`` -> ("in_hand", (0, 1)); ``"orientation"`` -> ("orientation", None)."""
     if name in TERM_NAMES:
@@ -97,6 +96,12 @@ class Axis:
             return min(self.values), max(self.values)
         what = "planner parameter" if self.planner else "weight"
         raise ConfigError(f"{what} {self.name!r} has no range for an optimiser: give low and high")
+
+    @property
+    def given_values(self) -> tuple[float, ...]:
+        """Every number the file gives the axis: its values and its bounds (each must be valid)."""
+        bounds = (self.low, self.high) if self.low is not None else ()
+        return (*(self.values or ()), *bounds)
 
     def to_dict(self) -> dict:
         out: dict = {"scale": "log" if self.log else "linear"}
@@ -165,7 +170,7 @@ class SearchSpace:
         the planner `base` (a parameter of another planner, a value out of its limits)."""
         for axis in self.planner_axes:
             where = f"{self.source}: {axis.name}"
-            for value in (*(axis.values or ()), *((axis.low, axis.high) if axis.low is not None else ())):
+            for value in axis.given_values:
                 try:
                     planner_config(self.planner_values({axis.name: value}), base)
                 except ValidationError as exc:
@@ -191,7 +196,7 @@ def _parse_axis(name: str, table: object, base: CostConfig) -> Axis:
     axis = _parse_range(f"weights.{name}", table)
     axis = Axis(name, term, components, axis.values, axis.low, axis.high, axis.log)
     probe = SearchSpace((axis,), source=f"weights.{name}")
-    for value in (*(axis.values or ()), *((axis.low, axis.high) if axis.low is not None else ())):
+    for value in axis.given_values:
         try:
             probe.apply({name: value}, base)
         except ConfigError as exc:
