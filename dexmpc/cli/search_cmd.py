@@ -23,6 +23,8 @@ from rich.table import Table
 from dexmpc.cli import EXIT_INTERRUPTED, PROG
 from dexmpc.cli.argtypes import duration_seconds, integer, non_negative_seconds, seed
 from dexmpc.cli.planner_args import add_planner_arguments, planner_overrides
+from dexmpc.cli.plant_args import add_plant_arguments, plant_options
+from dexmpc.runtime.spec import environment_record
 from dexmpc.tasks.registry import get_task_class
 from dexmpc.tuning.search import SearchInterrupted, SearchSettings, run_search
 from dexmpc.tuning.space import default_space_path, load_space
@@ -77,7 +79,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         metavar="N",
         type=integer(1),
         default=1,
-        help="seeds per evaluation (0..N-1); metrics are averaged, then scored (default: 1)",
+        help="seeds per evaluation (--first-seed .. --first-seed + N - 1); metrics are averaged, then scored "
+        "(default: 1)",
+    )
+    search.add_argument(
+        "--first-seed",
+        metavar="N",
+        type=seed,
+        default=0,
+        help="the first seed of every evaluation, to keep the seed you report out of the tuning (default: 0)",
     )
     search.add_argument(
         "--workers",
@@ -116,6 +126,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         search,
         title="planner of every evaluation (default: the task's; a space's [planner.NAME] axes vary its "
         "parameters; see docs/planners.md)",
+    )
+    add_plant_arguments(search)
+    search.add_argument(
+        "--hand-params",
+        metavar="FILE",
+        help="plan on our model with these parameters (a TOML as `dexmpc calibrate --out` writes)",
     )
     search.set_defaults(func=run)
     return search
@@ -166,6 +182,9 @@ def run(args: argparse.Namespace) -> int:
         retry_failed=args.retry_failed,
         seed=args.sampler_seed,
         planner=planner_overrides(args),
+        first_seed=args.first_seed,
+        # a twin plant, the paper's sensing, a calibrated model: tuning where the controller will run
+        environment=environment_record(**plant_options(args), hand_params=args.hand_params),
     )
 
     stderr = Console(stderr=True)

@@ -151,3 +151,42 @@ class RunSpec:
     @property
     def renders(self) -> bool:
         return self.video_path is not None or self.keep_frames > 0
+
+
+def environment_record(
+    plant: PlantSpec | None = None,
+    feedback: str = "full",
+    joint_feedback: bool | str = False,
+    hand_params: str | Path | None = None,
+) -> dict[str, Any]:
+    """Where a run happens -- the plant, what the planner is fed, the model it plans on -- as
+    JSON-able data, for callers that start runs elsewhere (a search's workers) and record the
+    settings (a study); {} for the default (our own model as the plant, full state). Paths are made
+    absolute, so a worker in another folder finds the same files."""
+    record: dict[str, Any] = {}
+    if plant is not None and plant.name != "sim":
+        record["plant"] = {
+            "name": plant.name,
+            **({"model_path": str(Path(plant.model_path).expanduser().resolve())} if plant.model_path else {}),
+            **({"perturb": dict(plant.perturb)} if plant.perturb else {}),
+        }
+    if plant is not None and plant.markers is not None and feedback == "markers" and plant.markers != MarkerNoise():
+        record.setdefault("plant", {"name": plant.name})["markers"] = plant.markers.model_dump(mode="json")
+    if feedback != "full":
+        record["feedback"] = feedback
+    if joint_feedback:
+        record["joint_feedback"] = joint_feedback
+    if hand_params is not None:
+        record["hand_params"] = str(Path(hand_params).expanduser().resolve())
+    return record
+
+
+def environment_options(record: dict[str, Any]) -> dict[str, Any]:
+    """RunSpec keyword arguments from an `environment_record`."""
+    options: dict[str, Any] = {k: record[k] for k in ("feedback", "joint_feedback", "hand_params") if k in record}
+    if "plant" in record:
+        plant = dict(record["plant"])
+        if plant.get("markers") is not None:
+            plant["markers"] = MarkerNoise(**plant["markers"])
+        options["plant"] = PlantSpec(**plant)
+    return options

@@ -23,7 +23,7 @@ import dexmpc
 from dexmpc.cost.weights import ConfigError, CostConfig
 from dexmpc.runtime.episode import run_task
 from dexmpc.runtime.pool import Outcome, WorkerPool, describe_exception
-from dexmpc.runtime.spec import RunSpec
+from dexmpc.runtime.spec import RunSpec, environment_options
 from dexmpc.text import one_line
 from dexmpc.tuning.score import average_metrics, task_score
 
@@ -32,14 +32,21 @@ EvalFn = Callable[[dict], dict]
 
 def run_evaluation(request: dict) -> dict:
     """Run one weight combination: ``request`` = {"task", "axis", "duration", "seeds", "cost",
-    "task_options", and optionally "planner" (RunSpec's planner settings)}; returns {"metrics"
+    "task_options", and optionally "planner" (RunSpec's planner settings), "first_seed" (the seeds
+    run are first_seed .. first_seed + seeds - 1) and "environment" (the plant, feedback and
+    planning model, an `environment_record`; always lock-step)}; returns {"metrics"
     (averaged over seeds), "per_seed", "score", "wall_s", "cpu_s", "simulated_s", "planner" (the
-    planner config the runs had)}. Raises on any failure (the executor records the reason)."""
+    planner config the runs had), "plant" (their plant and sensing), "seeds" (the seeds run)}.
+    Raises on any failure (the executor records the reason)."""
     start, cpu_start = time.perf_counter(), time.process_time()
     cost = CostConfig.model_validate(request["cost"])
     per_seed = []
     planner: dict = {}
-    for seed in range(int(request.get("seeds", 1))):
+    plant: dict = {}
+    seeds: list[int] = []
+    first = int(request.get("first_seed", 0))
+    environment = environment_options(request.get("environment") or {})
+    for seed in range(first, first + int(request.get("seeds", 1))):
         spec = RunSpec(
             request["task"],
             axis=request.get("axis"),
@@ -49,10 +56,13 @@ def run_evaluation(request: dict) -> dict:
             cost=cost,
             task_options=request.get("task_options") or {},
             planner=request.get("planner") or {},
+            **environment,
         )
         result, _log = run_task(spec)
         per_seed.append(result["metrics"])
+        seeds.append(result["config"]["seed"])
         planner = result["config"]["planner"]  # the same for every seed
+        plant = result["config"]["plant"]
     metrics = average_metrics(per_seed)
     return {
         "metrics": metrics,
@@ -62,6 +72,8 @@ def run_evaluation(request: dict) -> dict:
         "cpu_s": time.process_time() - cpu_start,  # this process's CPU time: independent of the load
         "simulated_s": float(request["duration"]) * len(per_seed),
         "planner": planner,
+        "plant": plant,  # the plant and sensing the runs had (the run JSON's config.plant)
+        "seeds": seeds,
     }
 
 

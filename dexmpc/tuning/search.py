@@ -39,6 +39,7 @@ from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.planners.sampling import SamplingConfig
 from dexmpc.runtime.episode import planner_settings
 from dexmpc.runtime.outputs import check_output_folder, to_jsonable, write_json
+from dexmpc.runtime.spec import SEED_LIMIT, RunSpec, environment_options
 from dexmpc.tasks.registry import get_task_class, make_task
 from dexmpc.text import one_line
 from dexmpc.tuning import report
@@ -81,6 +82,10 @@ class SearchSettings:
     retry_failed: bool = False
     seed: int = 0  # the samplers' seed
     planner: dict = field(default_factory=dict)  # planner settings over the task's (RunSpec.planner)
+    first_seed: int = 0  # the evaluations run seeds first_seed .. first_seed + seeds - 1
+    # where the evaluations run (runtime.spec.environment_record): a twin plant, the paper's
+    # sensing, a calibrated planning model; {}: our own model with full state. Always lock-step.
+    environment: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -183,6 +188,9 @@ def _settings_record(settings: SearchSettings, task_described: dict, planner: Sa
             "seeds": int(settings.seeds),
             "space": settings.space.to_dict(),
             **({"planner": planner.model_dump()} if planner is not None else {}),
+            # recorded only when set, so the studies from before them resume
+            **({"first_seed": int(settings.first_seed)} if settings.first_seed else {}),
+            **({"environment": settings.environment} if settings.environment else {}),
         }
     )
 
@@ -322,10 +330,24 @@ def run_search(
         raise ConfigError(f"duration must be a positive number of seconds (got {settings.duration})")
     if settings.seeds < 1 or (settings.workers is not None and settings.workers < 1):
         raise ConfigError("seeds and workers must be >= 1")
+    if settings.first_seed < 0 or settings.first_seed + settings.seeds > SEED_LIMIT:
+        raise ConfigError(f"seeds must lie in 0 .. {SEED_LIMIT - 1} (first seed {settings.first_seed})")
     space = settings.space
     options = dict(settings.task_options)
     if settings.axis is not None:
         options["axis"] = settings.axis
+    environment = environment_options(settings.environment)
+    # a bad plant, model file or hand-parameter file fails now, not in every worker
+    RunSpec(
+        settings.task,
+        axis=settings.axis,
+        duration=settings.duration,
+        seed=settings.first_seed,
+        task_options=settings.task_options,
+        **environment,
+    )
+    if "plant" in environment:
+        environment["plant"].check_model_loads()
     base_cost, base_planner = task_cls.defaults_for(**options)  # per-option defaults (rolling: per axis)
     planner_model = build_scene(SceneOptions(**task_cls.scene_overrides)).model if settings.planner else None
     planner = planner_settings(base_planner, settings.planner, planner_model)  # type: ignore[arg-type]
@@ -397,6 +419,8 @@ def run_search(
         "duration": float(settings.duration),
         "seeds": int(settings.seeds),
         "task_options": dict(settings.task_options),
+        "first_seed": int(settings.first_seed),
+        "environment": dict(settings.environment),
     }
     has_planner = bool(settings.planner or space.planner_axes)
 
@@ -474,6 +498,9 @@ def run_search(
                     trial.set_user_attr("cpu_s", result.get("cpu_s"))
                     if "planner" in result:
                         trial.set_user_attr("planner", result["planner"])
+                    if settings.environment:
+                        trial.set_user_attr("plant", result.get("plant"))
+                    trial.set_user_attr("seeds_run", result.get("seeds"))
                     study.tell(trial, float(score))
                     record["score"] = float(score)
                     record["simulated_s"] = result.get("simulated_s")
