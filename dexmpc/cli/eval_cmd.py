@@ -143,6 +143,7 @@ def run(args: argparse.Namespace, episode_fn=None) -> int:
             **plant["plant"].describe(),
             "feedback": plant["feedback"],
             "joint_feedback": plant["joint_feedback"],
+            **({"ball_offset": plant["ball_offset"]} if plant["ball_offset"] is not None else {}),
         },
         "workers": workers,
         **({"planner": planner} if planner else {}),

@@ -6,9 +6,12 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+import numpy as np
+
 from dexmpc.cli.argtypes import interval
 from dexmpc.cost.weights import ConfigError
 from dexmpc.estimation import FEEDBACK_MODES, JOINT_FEEDBACK
+from dexmpc.estimation.offset import check_offset
 from dexmpc.plants.twin import PERTURBATIONS, PLANT_NAMES, PlantSpec
 from dexmpc.sensing.markers import MarkerNoise
 from dexmpc.text import one_line
@@ -57,7 +60,29 @@ def add_plant_arguments(parser: argparse.ArgumentParser) -> None:
         "hand), true (the plant's joint angles, for diagnosis) or ekf (estimated from the plant's tendon "
         "lengths, as a tendon-driven hand's motor encoders give them: dexmpc/hardware/ekf.py)",
     )
+    group.add_argument(
+        "--ball-offset",
+        metavar="X,Y,Z|measure",
+        type=ball_offset,
+        help="with --feedback markers: added to every tracked ball position, mm in the palm frame (+x toward "
+        "the fingertips, +z out of the palm), where the plant's palm holds the ball elsewhere than the "
+        "planner's model; 'measure': measured on the plant first, with the ball placed on its palm "
+        "(docs/plants.md; default: none)",
+    )
     add_marker_arguments(group, when="with --feedback markers: ")
+
+
+def ball_offset(text: str) -> tuple[float, float, float] | str:
+    """--ball-offset: 'measure', or X,Y,Z in mm -> metres (argparse's one-line error otherwise)."""
+    if text.strip() == "measure":
+        return "measure"
+    parts = text.split(",")
+    try:
+        values = check_offset(np.array([float(p) for p in parts]) / 1000.0)
+    except ValueError as exc:
+        message = str(exc) if len(parts) == 3 else "expected X,Y,Z in mm or 'measure'"
+        raise argparse.ArgumentTypeError(f"{message} (got {text!r})") from None
+    return (float(values[0]), float(values[1]), float(values[2]))
 
 
 def add_marker_arguments(group: argparse._ActionsGroup, when: str = "") -> None:
@@ -98,4 +123,11 @@ def plant_options(args: argparse.Namespace) -> dict[str, Any]:
         perturb=args.perturb or {},
         markers=markers,
     )
-    return {"plant": spec, "feedback": args.feedback, "joint_feedback": JOINT_FEEDBACK[args.joint_feedback]}
+    if args.ball_offset is not None and args.feedback != "markers":
+        raise ConfigError("--ball-offset: only used with --feedback markers")
+    return {
+        "plant": spec,
+        "feedback": args.feedback,
+        "joint_feedback": JOINT_FEEDBACK[args.joint_feedback],
+        "ball_offset": args.ball_offset,
+    }

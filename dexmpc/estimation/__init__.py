@@ -31,12 +31,18 @@ def build_estimator(
     joint_feedback: bool | Literal["ekf"] = False,
     tracker: TrackerConfig | None = None,
     seed: int = 0,
+    ball_offset: np.ndarray | None = None,
 ) -> Estimator:
-    """The estimator of a ``--feedback`` mode for a planner on `scene`."""
+    """The estimator of a ``--feedback`` mode for a planner on `scene`; `ball_offset` (palm frame,
+    m, markers only): added to every tracked ball position (dexmpc/estimation/offset.py)."""
     if feedback == "full":
+        if ball_offset is not None:
+            raise ValueError("a ball offset is only used with markers feedback")
         return FullStateEstimator(scene)
     if feedback == "markers":
-        return ShadowEstimator(scene, initial_ctrl, tracker, joint_feedback=joint_feedback, seed=seed)
+        return ShadowEstimator(
+            scene, initial_ctrl, tracker, joint_feedback=joint_feedback, seed=seed, ball_offset=ball_offset
+        )
     raise ValueError(f"unknown feedback {feedback!r}; choose from {', '.join(FEEDBACK_MODES)}")
 
 

@@ -20,6 +20,7 @@ import numpy as np
 
 from dexmpc.estimation.base import Estimate, Estimator
 from dexmpc.estimation.injection import write_ball, write_joint_values, write_joints
+from dexmpc.estimation.offset import offset_mm
 from dexmpc.hardware.ekf import JointEKF, JointEKFConfig
 from dexmpc.models.scene import Scene
 from dexmpc.planners.rollout_backend import get_state
@@ -40,6 +41,7 @@ class ShadowEstimator(Estimator):
         joint_feedback: bool | Literal["ekf"] = False,
         seed: int = 0,
         ekf: JointEKFConfig | None = None,
+        ball_offset: np.ndarray | None = None,
     ) -> None:
         self.scene = scene
         self.model = scene.model
@@ -55,6 +57,9 @@ class ShadowEstimator(Estimator):
         self.resets = 0
         self.tracker = self._new_tracker()
         self._fixed_quat = np.array([1.0, 0.0, 0.0, 0.0])
+        # palm frame, m: added to every tracked position (dexmpc/estimation/offset.py); None: none
+        self.ball_offset = None if ball_offset is None else np.asarray(ball_offset, dtype=float).copy()
+        self._palm_site = self.model.site("ball_target").id
 
     def _new_tracker(self) -> BallTracker:
         radius = self.scene.options.ball_radius + MARKER_RADIUS
@@ -66,6 +71,7 @@ class ShadowEstimator(Estimator):
             "joint_feedback": self.joint_feedback,
             "tracker": self.tracker_config.model_dump(),
             **({"ekf": self.ekf.config.model_dump()} if self.ekf is not None else {}),
+            **({"ball_offset_mm": offset_mm(self.ball_offset)} if self.ball_offset is not None else {}),
         }
 
     def reset(self, time: float) -> None:
@@ -101,7 +107,10 @@ class ShadowEstimator(Estimator):
         measured_at = math.nan  # no fit yet: the shadow's ball runs on its own
         track = self.tracker.estimate_at(obs.time)  # frames arrive after capture: never before the filter
         if track.position is not None:
-            write_ball(self.scene, self.data, track.position, self._fixed_quat, track.velocity, np.zeros(3))
+            position = track.position
+            if self.ball_offset is not None:  # the palm's frame now (it moves on an arm)
+                position = position + self.data.site_xmat[self._palm_site].reshape(3, 3) @ self.ball_offset
+            write_ball(self.scene, self.data, position, self._fixed_quat, track.velocity, np.zeros(3))
             measured_at = track.time - track.age_s
         if self.ekf is not None:
             if obs.tendon_lengths is not None:

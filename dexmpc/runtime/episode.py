@@ -27,6 +27,7 @@ from pydantic import ValidationError
 import dexmpc
 from dexmpc.cost.weights import ConfigError, load_cost_config, read_toml, validation_message
 from dexmpc.estimation import build_estimator
+from dexmpc.estimation.offset import OffsetUnmeasurable, measure_ball_offset
 from dexmpc.models.scene import Scene, SceneOptions, build_scene
 from dexmpc.planners.registry import planner_config
 from dexmpc.planners.sampling import SamplingConfig
@@ -40,6 +41,7 @@ from dexmpc.tasks.registry import get_task_class, make_task
 
 # on_progress(simulated seconds so far, total simulated seconds)
 ProgressCallback = Callable[[float, float], None]
+OFFSET_SEED = 1000  # the ball-offset gauge's seeds: seed + this, apart from the run's own
 
 
 class EpisodeInterrupted(Exception):  # not an error: the user stopped the run
@@ -200,6 +202,15 @@ def prepare(spec: RunSpec) -> _Prepared:
         file_planner(spec.weights_path, task.planner_defaults, scene.model), spec.planner, scene.model
     )
     plant = build_plant(spec.plant, scene, task.initial_ctrl(), task, seed=spec.seed)
+    ball_offset = spec.ball_offset
+    if ball_offset == "measure":  # on a plant of its own, so the run's plant starts untouched
+        gauge = build_plant(spec.plant, scene, task.initial_ctrl(), None, seed=spec.seed + OFFSET_SEED)
+        try:
+            ball_offset = measure_ball_offset(gauge, scene, spec.tracker, seed=spec.seed + OFFSET_SEED)
+        except OffsetUnmeasurable as exc:
+            raise ConfigError(str(exc)) from None
+        finally:
+            gauge.close()
     estimator = build_estimator(
         spec.feedback,
         scene,
@@ -207,6 +218,7 @@ def prepare(spec: RunSpec) -> _Prepared:
         joint_feedback=spec.joint_feedback,
         tracker=spec.tracker,
         seed=spec.seed,
+        ball_offset=None if ball_offset is None else np.asarray(ball_offset),
     )
     config = {
         "task": spec.task,
@@ -220,6 +232,8 @@ def prepare(spec: RunSpec) -> _Prepared:
         **({"lookahead": spec.lookahead} if spec.lookahead is not None else {}),
         "plant": {**plant.describe(), "feedback": estimator.describe()},
     }
+    if spec.ball_offset is not None:
+        config["plant"]["feedback"]["ball_offset_from"] = "measured" if spec.ball_offset == "measure" else "given"
     if calibration is not None:
         config["hand_params"] = {"hand": calibration.hand, "physics": calibration.physics}
     return _Prepared(scene, task, planner_config, float(duration), config, plant, estimator)

@@ -12,6 +12,7 @@ from typing import Any, Literal
 
 from dexmpc.cost.weights import ConfigError, CostConfig
 from dexmpc.estimation import FEEDBACK_MODES
+from dexmpc.estimation.offset import check_offset
 from dexmpc.hardware.ekf import JointEKFConfig
 from dexmpc.plants.twin import PlantSpec
 from dexmpc.runtime.closed_loop import CONTROL_HZ, check_lookahead
@@ -64,6 +65,9 @@ class RunSpec:
     lookahead: real time only: plan from the estimate predicted ahead by this many seconds (the
       nominal's actions applied on the planner's model), or "auto" (by how long plans have been
       taking to be ready after their estimate); None: from the estimate itself.
+    ball_offset: with feedback "markers": added to every tracked ball position, in the palm frame,
+      metres (x, y, z), or "measure": measured on the plant before the run, with the ball placed on
+      its palm (dexmpc/estimation/offset.py); None: positions pass unchanged.
     """
 
     task: str
@@ -91,6 +95,7 @@ class RunSpec:
     hand_params: Any = None
     log_path: Path | None = None
     lookahead: float | str | None = None
+    ball_offset: Any = None
 
     def __post_init__(self) -> None:
         get_task_class(self.task)  # bad names fail before anything is built
@@ -109,6 +114,14 @@ class RunSpec:
             raise ConfigError(f"joint feedback must be none, true or ekf (got {self.joint_feedback!r})")
         if self.joint_feedback and self.feedback != "markers":
             raise ConfigError("joint feedback is only used with --feedback markers (full feedback has the joints)")
+        if self.ball_offset is not None:
+            if self.feedback != "markers":
+                raise ConfigError("a ball offset is only used with --feedback markers (full feedback maps the palm)")
+            if not (isinstance(self.ball_offset, str) and self.ball_offset == "measure"):
+                try:
+                    object.__setattr__(self, "ball_offset", tuple(check_offset(self.ball_offset)))
+                except (TypeError, ValueError) as exc:
+                    raise ConfigError(str(exc)) from None
         if self.feedback == "markers" and self.plant.markers is None:
             object.__setattr__(self, "plant", replace(self.plant, markers=MarkerNoise()))
         if self.joint_feedback == "ekf" and self.plant.tendon_noise_m is None:
@@ -158,6 +171,7 @@ def environment_record(
     feedback: str = "full",
     joint_feedback: bool | str = False,
     hand_params: str | Path | None = None,
+    ball_offset: Any = None,
 ) -> dict[str, Any]:
     """Where a run happens -- the plant, what the planner is fed, the model it plans on -- as
     JSON-able data, for callers that start runs elsewhere (a search's workers) and record the
@@ -178,12 +192,15 @@ def environment_record(
         record["joint_feedback"] = joint_feedback
     if hand_params is not None:
         record["hand_params"] = str(Path(hand_params).expanduser().resolve())
+    if ball_offset is not None:
+        record["ball_offset"] = ball_offset if isinstance(ball_offset, str) else [float(v) for v in ball_offset]
     return record
 
 
 def environment_options(record: dict[str, Any]) -> dict[str, Any]:
     """RunSpec keyword arguments from an `environment_record`."""
-    options: dict[str, Any] = {k: record[k] for k in ("feedback", "joint_feedback", "hand_params") if k in record}
+    keys = ("feedback", "joint_feedback", "hand_params", "ball_offset")
+    options: dict[str, Any] = {k: record[k] for k in keys if k in record}
     if "plant" in record:
         plant = dict(record["plant"])
         if plant.get("markers") is not None:
