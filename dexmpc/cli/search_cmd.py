@@ -3,7 +3,8 @@
     dexmpc search TASK [--space FILE] [--strategy grid|cmaes|tpe|random] [--budget N] [--duration S]
                        [--seeds N] [--workers N] [--ray ADDRESS] [--storage URL] [--study NAME]
                        [--out DIR] [--eval-timeout S] [--axis AXIS] [--task-option K=V] [--retry-failed]
-                       [--planner ps|mppi|cem] [planner settings]
+                       [--planner ps|mppi|cem] [planner settings] [--first-seed N]
+                       [plant and sensing flags, as on `dexmpc run`] [--hand-params FILE]
 
 Running the same command again resumes the search (see dexmpc.tuning.search).
 """
