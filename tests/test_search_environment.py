@@ -103,3 +103,10 @@ def test_bad_environment_input_is_one_line_with_exit_2(tmp_path, capsys, flags, 
     assert code == 2
     assert message in one_error_line(capsys.readouterr().err)
     assert not (out / "search.db").exists()
+
+
+def test_the_best_weights_file_says_where_they_were_tuned(tmp_path):
+    s = settings(tmp_path, budget=1, first_seed=1, seeds=2, environment=PERTURBED_MARKERS)
+    run_search(s, fn=fake_eval)
+    header = (s.out / "best_weights.toml").read_text()
+    assert "plant perturbed" in header and "feedback markers" in header and "(1-2)" in header

@@ -83,6 +83,28 @@ def write_markdown(path: Path, rows: list[dict], columns: list[str], header: lis
     write_text_atomic(path, "\n".join(lines) + "\n")
 
 
+def _seeds_text(settings: Any) -> str:
+    first = getattr(settings, "first_seed", 0)
+    if settings.seeds == 1:
+        return f"seed {first}"
+    return f"{settings.seeds} seeds ({first}-{first + settings.seeds - 1})"
+
+
+def _environment_text(settings: Any) -> str:
+    """Where the evaluations ran, in words ('' on our own model with full state)."""
+    env = getattr(settings, "environment", None) or {}
+    parts = []
+    if "plant" in env:
+        plant = env["plant"]
+        parts.append(f"plant {plant['name']}" + (f" ({plant['model_path']})" if plant.get("model_path") else ""))
+        if plant.get("perturb"):
+            parts.append("perturb " + ",".join(f"{k}={v:g}" for k, v in plant["perturb"].items()))
+    for key in ("feedback", "joint_feedback", "ball_offset", "hand_params"):
+        if key in env:
+            parts.append(f"{key.replace('_', ' ')} {env[key]}")
+    return "; ".join(parts)
+
+
 def write_best_weights(path: Path, trial: Any, settings: Any, formula: ScoreFormula) -> None:
     weights = trial.user_attrs.get("weights") or {}
     metrics = trial.user_attrs.get("metrics") or {}
@@ -90,7 +112,8 @@ def write_best_weights(path: Path, trial: Any, settings: Any, formula: ScoreForm
     lines = [
         f"# Best weights of a dexmpc search on task {settings.task!r} (strategy {settings.strategy}).",
         f"# Trial {trial.number}: score {trial.value:.4g} ({formula.formula}); {shown}",
-        f"# {settings.duration:g} s per evaluation, {settings.seeds} seed(s). Norms keep the task's defaults.",
+        f"# {settings.duration:g} s per evaluation, {_seeds_text(settings)}. Norms keep the task's defaults.",
+        *(f"# Tuned where: {text}" for text in [_environment_text(settings)] if text),
         f"# Use: dexmpc run {settings.task} --weights {path.name}",
         "",
         "[weights]",
@@ -188,8 +211,9 @@ def write_reports(study: Any, space: SearchSpace, settings: Any, out: Path, form
         f"# Search `{study.study_name}`: task {settings.task}, strategy {settings.strategy}",
         "",
         f"- score = {formula.formula} (higher is better)",
-        f"- {settings.duration:g} s simulated per evaluation, {settings.seeds} seed(s); "
+        f"- {settings.duration:g} s simulated per evaluation, {_seeds_text(settings)}; "
         f"{len(complete)} complete, {len(rows) - len(complete)} failed",
+        *(f"- evaluated on: {text} (lock-step)" for text in [_environment_text(settings)] if text),
         f"- varied: {', '.join(space.names)}; every other weight is the task's default",
     ]
     if settings.planner:
