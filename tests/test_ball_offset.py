@@ -96,3 +96,8 @@ def test_bad_ball_offsets_are_one_line_with_exit_2(tmp_path, capsys, flags, mess
     assert main(["run", "rolling", "--duration", "0.1", "--json", str(out), *flags]) == 2
     assert message in one_error_line(capsys.readouterr().err)
     assert not out.exists()
+
+
+def test_a_hand_run_refuses_to_measure_the_offset(capsys):
+    assert main(["hand", "rehearse", "rolling", "--ball-offset", "measure"]) == 2
+    assert "give X,Y,Z in mm" in one_error_line(capsys.readouterr().err)

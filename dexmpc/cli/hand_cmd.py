@@ -20,7 +20,7 @@ from rich.table import Table
 
 from dexmpc.cli import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, PROG
 from dexmpc.cli.argtypes import duration_seconds, integer, interval, lookahead, seed
-from dexmpc.cli.plant_args import add_marker_arguments, marker_values
+from dexmpc.cli.plant_args import add_marker_arguments, ball_offset, marker_values
 from dexmpc.cost.weights import ConfigError
 from dexmpc.hardware.errors import HardwareError, HardwareFailure
 from dexmpc.hardware.session import (
@@ -93,6 +93,15 @@ def _add_driver_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--tendon-model", metavar="FILE", help="tendon-model TOML (default: the shipped one)")
 
 
+def given_ball_offset(text: str) -> tuple[float, float, float]:
+    """--ball-offset on a hand: X,Y,Z in mm ('measure' needs a simulated plant)."""
+    if text.strip() == "measure":
+        raise argparse.ArgumentTypeError("on a hand, measure the offset with the ball on its palm and give X,Y,Z in mm")
+    offset = ball_offset(text)
+    assert not isinstance(offset, str)
+    return offset
+
+
 def _add_loop_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("task", metavar="TASK", help="a task without a simulated scenario (not catching's throws)")
     parser.add_argument("--axis", help="rolling: axis in the hand frame (default: -y)")
@@ -121,6 +130,13 @@ def _add_loop_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="auto|S",
         help="plan from the estimate predicted ahead by S seconds with the plan in flight, or auto (by how "
         f"long plans take to be ready), or 0 (default: {DEFAULT_LOOKAHEAD})",
+    )
+    parser.add_argument(
+        "--ball-offset",
+        type=given_ball_offset,
+        metavar="X,Y,Z",
+        help="mm added to every tracked ball position, in the palm frame: where your hand's palm holds the "
+        "ball elsewhere than the model's (measure it with the ball on the palm; docs/plants.md)",
     )
     parser.add_argument(
         "--mocap-rate",
@@ -224,6 +240,7 @@ def _run_spec(args: argparse.Namespace) -> object:
         nthread=args.nthread,
         log_path=args.log,
         lookahead=args.lookahead or None,
+        ball_offset=args.ball_offset,
     )
 
 
