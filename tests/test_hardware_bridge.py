@@ -216,3 +216,15 @@ def test_without_the_dynamixel_sdk_the_driver_says_which_extra(monkeypatch, caps
     monkeypatch.setitem(sys.modules, "dynamixel_sdk", None)  # import fails as if not installed
     assert main(["hand", "check", "--qtm", "127.0.0.1:1", "--serial-port", "/dev/ttyUSB0"]) == 2
     assert "pip install 'dexmpc[hardware]'" in capsys.readouterr().err
+
+
+def test_hand_check_reports_the_ball_offset_of_a_ball_lying_higher(scene, bus, tmp_path) -> None:
+    """The ball lies 5 mm higher on the hand's palm than on the model's: --ball-offset 0,0,-5."""
+    higher = BallMarkers(scene.ball_rest_pos + scene.hand_to_world @ np.array([0.0, 0.0, 0.005]))
+    out = tmp_path / "check.json"
+    with FakeQtmServer(higher) as server:
+        argv = ["hand", "check", "--qtm", f"127.0.0.1:{server.port}", "--serial-port", bus.port, "--seconds", "1",
+                "--json", str(out)]  # fmt: skip
+        assert main(argv) == 0
+    offset = json.loads(out.read_text())["tracker"]["ball_offset_mm"]
+    np.testing.assert_allclose(offset, [0.0, 0.0, -5.0], atol=0.5)

@@ -276,6 +276,9 @@ def _check(args: argparse.Namespace) -> int:
     residual = tracker["rms_residual_mm"]
     table.add_row("tracker", f"{tracker['fits']}/{tracker['frames']} frames fitted"
                   + (f", median residual {residual:.2f} mm" if residual is not None else ""))
+    if tracker["ball_offset_mm"] is not None:
+        offset = ",".join(f"{v:.1f}" for v in tracker["ball_offset_mm"])
+        table.add_row("ball offset", f"--ball-offset {offset} (if the ball lay on the palm)")
     table.add_row("driver", ", ".join(f"{k}={v}" for k, v in driver.items() if k not in ("actuators", "last_send")))
     console.print(table)
     if args.json:

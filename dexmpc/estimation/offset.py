@@ -65,8 +65,13 @@ def measure_ball_offset(
                     centres.append(fit.centre)
     if not centres:
         raise OffsetUnmeasurable("no marker fit of the ball on the plant's palm: cannot measure --ball-offset")
-    measured = np.mean(centres, axis=0)
-    return scene.hand_to_world.T @ (scene.ball_rest_pos - measured)
+    return offset_to_rest(scene, np.mean(centres, axis=0))
+
+
+def offset_to_rest(scene: Scene, measured: np.ndarray) -> np.ndarray:
+    """The palm-frame offset (m) from a ball measured at world position `measured`, lying on the
+    palm, to where `scene`'s model rests it (the scene's palm at its home pose)."""
+    return scene.hand_to_world.T @ (scene.ball_rest_pos - np.asarray(measured, dtype=float))
 
 
 def check_offset(offset: np.ndarray) -> np.ndarray:

@@ -158,6 +158,7 @@ def _connect_mocap(bridge: BridgeOptions) -> Any:
 def check(bridge: BridgeOptions, scene: Scene, *, seconds: float = 2.0) -> dict:
     """Connect to the motion capture and the driver, stream for `seconds`, move nothing: the mocap's
     rate and losses, the tracker's fits on the frames, the driver's status."""
+    from dexmpc.estimation.offset import offset_mm, offset_to_rest
     from dexmpc.sensing.markers import MARKER_RADIUS
     from dexmpc.sensing.tracker import BallTracker
 
@@ -167,7 +168,7 @@ def check(bridge: BridgeOptions, scene: Scene, *, seconds: float = 2.0) -> dict:
         mocap = _connect_mocap(bridge)
         try:
             tracker = BallTracker(scene.options.ball_radius + MARKER_RADIUS)
-            fits, frames, residuals, last = 0, 0, [], None
+            fits, frames, residuals, centres, last = 0, 0, [], [], None
             end = wallclock.monotonic() + seconds
             while wallclock.monotonic() < end:
                 for frame in mocap.frames():
@@ -176,6 +177,7 @@ def check(bridge: BridgeOptions, scene: Scene, *, seconds: float = 2.0) -> dict:
                     if estimate.fit is not None:
                         fits += 1
                         residuals.append(estimate.fit.rms_m)
+                        centres.append(estimate.fit.centre)
                         last = estimate.position
                 wallclock.sleep(0.02)
             stats = mocap.stats()
@@ -195,6 +197,8 @@ def check(bridge: BridgeOptions, scene: Scene, *, seconds: float = 2.0) -> dict:
             "fit_rate": fits / frames if frames else 0.0,
             "rms_residual_mm": 1000.0 * float(np.median(residuals)) if residuals else None,
             "ball_position_m": None if last is None else [float(v) for v in last],
+            # with the ball lying on the palm: the --ball-offset that puts it on the model's resting point
+            "ball_offset_mm": offset_mm(offset_to_rest(scene, np.mean(centres, axis=0))) if centres else None,
         },
         "driver": status,
     }
