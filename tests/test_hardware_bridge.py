@@ -140,13 +140,21 @@ def test_a_dry_run_moves_no_motor(qtm, bus, scene) -> None:
     assert all(bus.goal_ticks(i) == 0 for i in MOTOR_IDS)
 
 
+def _ctrl_c_reaches_it() -> None:
+    """The child's SIGINT as in a terminal: under a background job (CI started with `&`) it
+    inherits SIGINT ignored, and Python then installs no KeyboardInterrupt handler."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_sends_the_safe_pose_before_exit(qtm, bus, scene, tmp_path) -> None:
     out = tmp_path / "run.json"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     command = [sys.executable, "-m", "dexmpc", "hand", "run", "rolling", "--qtm", f"127.0.0.1:{qtm.port}",
                "--serial-port", bus.port, "--duration", "60", "--nthread", "2", "--json", str(out),
                "--log", str(tmp_path / "run.npz")]
-    proc = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=_ctrl_c_reaches_it
+    )
     try:
         deadline = time.monotonic() + WAIT_S
         while bus.packets_seen < 200 and time.monotonic() < deadline and proc.poll() is None:
