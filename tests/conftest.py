@@ -23,6 +23,32 @@ def one_error_line(err: str) -> str:
     return lines[0]
 
 
+def rolling_search_settings(tmp_path: Path, space: dict, **over):
+    """A rolling search over `space` (a search-space table) with 0.1-s evaluations on one worker,
+    its outputs and study in tmp_path / "out", study "s"; `over` replaces any of those."""
+    from dexmpc.tasks.rolling import RollingTask
+    from dexmpc.tuning.search import SearchSettings
+    from dexmpc.tuning.space import parse_space
+
+    values = dict(
+        task="rolling",
+        space=parse_space(space, RollingTask.default_cost),
+        duration=0.1,
+        workers=1,
+        out=tmp_path / "out",
+        study="s",
+    )
+    values.update(over)
+    return SearchSettings(**values)
+
+
+def search_study(settings):
+    """The Optuna study a search with `settings` stored (in its default storage)."""
+    import optuna
+
+    return optuna.load_study(study_name=settings.study, storage=f"sqlite:///{settings.out.resolve() / 'search.db'}")
+
+
 @pytest.fixture(scope="module")
 def scene():
     """Our hand's ball scene (modules that need another define their own `scene`)."""

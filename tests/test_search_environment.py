@@ -6,16 +6,14 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from conftest import one_error_line
+from conftest import one_error_line, rolling_search_settings, search_study
 from search_fakes import fake_eval
 
 from dexmpc.cli.main import main
 from dexmpc.cost.weights import ConfigError
 from dexmpc.plants.twin import PlantSpec
 from dexmpc.runtime.spec import environment_options, environment_record
-from dexmpc.tasks.rolling import RollingTask
 from dexmpc.tuning.search import SETTINGS_ATTR, SearchSettings, finished_trials, run_search
-from dexmpc.tuning.space import parse_space
 
 optuna = pytest.importorskip("optuna")
 
@@ -25,20 +23,7 @@ PERTURBED_MARKERS = environment_record(PlantSpec("perturbed", perturb={"friction
 
 
 def settings(tmp_path: Path, space: dict = TWO_POINTS, **over) -> SearchSettings:
-    values = dict(
-        task="rolling",
-        space=parse_space(space, RollingTask.default_cost),
-        duration=0.1,
-        workers=1,
-        out=tmp_path / "out",
-        study="s",
-    )
-    values.update(over)
-    return SearchSettings(**values)
-
-
-def study_of(s: SearchSettings):
-    return optuna.load_study(study_name=s.study, storage=f"sqlite:///{s.out.resolve() / 'search.db'}")
+    return rolling_search_settings(tmp_path, space, **over)
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +32,7 @@ def twin_trial(tmp_path_factory):
     seeds 3 and 4."""
     s = settings(tmp_path_factory.mktemp("twin"), ONE_POINT, seeds=2, first_seed=3, environment=PERTURBED_MARKERS)
     run_search(s)
-    (trial,) = finished_trials(study_of(s))
+    (trial,) = finished_trials(search_study(s))
     return trial
 
 
@@ -83,7 +68,7 @@ def test_a_resume_from_another_first_seed_is_refused(tmp_path):
 def test_a_search_on_our_model_from_seed_0_records_neither(tmp_path):
     s = settings(tmp_path, budget=1)
     run_search(s, fn=fake_eval)
-    recorded = study_of(s).user_attrs[SETTINGS_ATTR]
+    recorded = search_study(s).user_attrs[SETTINGS_ATTR]
     assert "environment" not in recorded and "first_seed" not in recorded
 
 

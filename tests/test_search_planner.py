@@ -7,14 +7,12 @@ import json
 from pathlib import Path
 
 import pytest
-from conftest import one_error_line
+from conftest import one_error_line, rolling_search_settings, search_study
 from search_fakes import fake_eval
 
 from dexmpc.cli.main import main
 from dexmpc.cost.weights import ConfigError
-from dexmpc.tasks.rolling import RollingTask
 from dexmpc.tuning.search import SETTINGS_ATTR, SearchSettings, finished_trials, run_search
-from dexmpc.tuning.space import parse_space
 
 optuna = pytest.importorskip("optuna")
 
@@ -23,20 +21,7 @@ TEMPERATURE_GRID = {"planner": {"temperature": {"values": [0.5, 5.0]}}}
 
 
 def settings(tmp_path: Path, space: dict, **over) -> SearchSettings:
-    values = dict(
-        task="rolling",
-        space=parse_space(space, RollingTask.default_cost),
-        duration=0.1,
-        workers=2,
-        out=tmp_path / "out",
-        study="s",
-    )
-    values.update(over)
-    return SearchSettings(**values)
-
-
-def study_of(s: SearchSettings):
-    return optuna.load_study(study_name=s.study, storage=f"sqlite:///{s.out.resolve() / 'search.db'}")
+    return rolling_search_settings(tmp_path, space, **{"workers": 2, **over})
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +30,7 @@ def mppi_search(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("mppi")
     s = settings(tmp, TEMPERATURE_GRID, planner={"name": "mppi", "ess_fraction": 0.5})
     run_search(s)
-    return s, finished_trials(study_of(s))
+    return s, finished_trials(search_study(s))
 
 
 def test_search_with_a_planner_runs_every_trial_with_it(mppi_search):
@@ -73,7 +58,7 @@ def test_an_optimiser_samples_a_planner_axis_within_its_bounds(tmp_path):
     space = {"planner": {"sigma": {"low": 0.1, "high": 0.4}}}
     s = settings(tmp_path, space, strategy="random", budget=2)
     run_search(s)
-    sigmas = [(t.params["planner.sigma"], t.user_attrs["planner"]["sigma"]) for t in finished_trials(study_of(s))]
+    sigmas = [(t.params["planner.sigma"], t.user_attrs["planner"]["sigma"]) for t in finished_trials(search_study(s))]
     assert len(sigmas) == 2 and all(0.1 <= asked == ran <= 0.4 for asked, ran in sigmas)
 
 
@@ -81,7 +66,7 @@ def test_an_integer_planner_axis_is_sampled_as_integers(tmp_path):
     space = {"planner": {"num_elites": {"low": 2, "high": 5}}}
     s = settings(tmp_path, space, strategy="random", budget=4, planner={"name": "cem"})
     run_search(s, fn=fake_eval)
-    elites = [t.user_attrs["planner_settings"]["num_elites"] for t in finished_trials(study_of(s))]
+    elites = [t.user_attrs["planner_settings"]["num_elites"] for t in finished_trials(search_study(s))]
     assert all(isinstance(n, int) and 2 <= n <= 5 for n in elites)
 
 
@@ -95,7 +80,7 @@ def test_a_search_with_the_default_planner_records_no_planner(tmp_path):
     """So the studies from before planners resume as they did."""
     s = settings(tmp_path, ORIENTATION_GRID, planner={"name": "ps"})
     run_search(s, fn=fake_eval)
-    assert "planner" not in study_of(s).user_attrs[SETTINGS_ATTR]
+    assert "planner" not in search_study(s).user_attrs[SETTINGS_ATTR]
 
 
 def test_a_search_of_weights_alone_writes_no_planner_table(tmp_path):
