@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import imageio.v2 as imageio
@@ -182,3 +183,38 @@ def test_encode_png_and_jpeg() -> None:
     img = Image.open(io.BytesIO(jpg))
     assert img.format == "JPEG"
     assert img.size == (W, H)
+
+
+def _child_pids() -> list[int]:
+    pid = os.getpid()
+    return [int(c) for t in Path(f"/proc/{pid}/task").iterdir() for c in (t / "children").read_text().split()]
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux /proc to find the ffmpeg process")
+def test_an_interrupt_during_a_frame_write_leaves_a_video_with_every_frame(tmp_path: Path) -> None:
+    """Ctrl-C while a frame is going down the pipe to ffmpeg waits until the frame is written, so
+    the recording closes as a playable video (imageio kills ffmpeg on an interrupt inside its write,
+    which leaves an MP4 with no index). ffmpeg is paused so that the interrupt lands in the write."""
+    import signal
+    import threading
+
+    model = _model()
+    out = tmp_path / "v.mp4"
+    rec = VideoRecorder(model, out, width=640, height=480, camera="side")  # a frame overfills the pipe
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    before = set(_child_pids())
+    rec.capture(data)
+    (ffmpeg,) = set(_child_pids()) - before
+
+    def interrupt_then_resume() -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.2)
+        os.kill(ffmpeg, signal.SIGCONT)
+
+    os.kill(ffmpeg, signal.SIGSTOP)
+    threading.Timer(0.3, interrupt_then_resume).start()
+    with pytest.raises(KeyboardInterrupt):
+        rec.capture(data)  # blocks in the write until ffmpeg resumes
+    assert rec.close() == out
+    assert len(_read_mp4(out)) == rec.frame_count == 2

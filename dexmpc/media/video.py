@@ -36,6 +36,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco  # noqa: E402, RUF100
 
+from dexmpc.runtime.outputs import interrupts_held  # noqa: E402
+
 __all__ = [
     "VIDEO_SUFFIXES",
     "VideoRecorder",
@@ -165,6 +167,12 @@ class VideoRecorder:
             self._write(frame)
 
     def _write(self, frame: np.ndarray) -> None:
+        # An interrupt inside the pipe write makes imageio kill ffmpeg, which leaves a file with no
+        # index (unplayable) that close() would then rename; so it waits until the frame is written.
+        with interrupts_held(deliver_after=True):
+            self._write_frame(frame)
+
+    def _write_frame(self, frame: np.ndarray) -> None:
         try:
             if self._writer is None:
                 assert self._partial is not None

@@ -135,10 +135,12 @@ def _probe_folder(folder: Path, message: str) -> None:
 
 
 @contextmanager
-def interrupts_held() -> Iterator[list[int]]:
+def interrupts_held(*, deliver_after: bool = False) -> Iterator[list[int]]:
     """Hold Ctrl-C and SIGTERM while result files are being finished, so a second Ctrl-C cannot
     leave a half-written file; yields the signals that came meanwhile (the caller is stopping
-    anyway, or its result is complete). Only the main thread can; elsewhere nothing is held."""
+    anyway, or its result is complete). With ``deliver_after`` those signals are raised again once
+    the block is done, so the interrupt still stops the caller, only not halfway through the block.
+    Only the main thread can; elsewhere nothing is held."""
     held: list[int] = []
     if threading.current_thread() is not threading.main_thread():
         yield held
@@ -151,3 +153,6 @@ def interrupts_held() -> Iterator[list[int]]:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+    if deliver_after:
+        for signum in dict.fromkeys(held):
+            signal.raise_signal(signum)
