@@ -160,6 +160,15 @@ def test_eval_refuses_a_twin_model_that_does_not_load(tmp_path, capsys):
     assert "not the Faive P0 hand" in one_error_line(capsys.readouterr().err)
 
 
+def test_eval_refuses_flags_that_do_not_go_together_before_any_episode(tmp_path, capsys):
+    """RunSpec's own checks (here: joint feedback without the paper's sensing) stop `eval` with one
+    line and exit 2 before its output folder is made, as they stop `run`."""
+    out = tmp_path / "e"
+    assert main(["eval", "--tasks", "catching", "--throws", "1", "--joint-feedback", "true", "--out", str(out)]) == 2
+    assert "joint feedback is only used with --feedback markers" in one_error_line(capsys.readouterr().err)
+    assert not out.exists()
+
+
 def test_the_arm_scene_has_an_official_twin(official_model_path):
     arm = build_scene(SceneOptions(arm=True))
     task = RollingTask(arm)

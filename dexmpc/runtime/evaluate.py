@@ -110,8 +110,8 @@ def plan_episodes(
     DEFAULT_EVAL_DURATION_S, or, for a task with an `until_done_text` (catching), until it stops
     itself (catching: after its `throws` throws). `planner`: every episode's planner settings over
     its task's (`name`: ps, mppi, cem, at the task's shared settings, and parameters; None: the
-    task's). Weights files (and their [planner] tables) and the planner settings are checked here,
-    against every task, so a bad one fails before any run."""
+    task's). Weights files (and their [planner] tables), the planner settings and each episode's
+    run (`episode_run_spec`) are checked here, against every task, so a bad one fails before any run."""
     weights = dict(weights or {})
     for task in tasks:
         get_task_class(task)
@@ -152,6 +152,8 @@ def plan_episodes(
                     planner=dict(planner or {}),
                 )
             )
+    for spec in specs:  # RunSpec's checks (flags that do not go together) here, not in every worker
+        episode_run_spec(spec)
     return specs
 
 
@@ -187,9 +189,9 @@ def episode_series(task: str, result: dict, log) -> dict:
     return series
 
 
-def run_episode(spec: EpisodeSpec) -> dict:
-    """Run one episode (single-threaded); {"result": the `run --json` object, "series": plot data}."""
-    run = RunSpec(
+def episode_run_spec(spec: EpisodeSpec) -> RunSpec:
+    """The run of one episode (single-threaded); constructing it validates it (ConfigError, one line)."""
+    return RunSpec(
         spec.task,
         axis=spec.axis,
         duration=spec.duration,
@@ -200,7 +202,11 @@ def run_episode(spec: EpisodeSpec) -> dict:
         planner=spec.planner,
         **spec.plant_options,
     )
-    result, log = run_task(run)
+
+
+def run_episode(spec: EpisodeSpec) -> dict:
+    """Run one episode (single-threaded); {"result": the `run --json` object, "series": plot data}."""
+    result, log = run_task(episode_run_spec(spec))
     return {"result": result, "series": episode_series(spec.task, result, log)}
 
 
