@@ -103,11 +103,10 @@ def test_the_plots_show_the_cost_terms_over_time_and_over_the_horizon(session):
 def test_a_step_while_paused_advances_one_control_period(session):
     session.toggle_pause()
     try:
-        time.sleep(0.2)  # a step under way finishes
+        assert _wait_for(lambda: session.holding)  # the step under way when it paused is done
         held = len(session.loop.log.times)
         session.step()
-        assert _wait_for(lambda: len(session.loop.log.times) > held)
-        time.sleep(0.2)
+        assert _wait_for(lambda: len(session.loop.log.times) > held and session.holding)
         assert len(session.loop.log.times) == held + 1
     finally:
         session.toggle_pause()
@@ -135,7 +134,7 @@ def test_saved_weights_match_the_planners_whole_set(session, tmp_path):
 def test_pause_holds_the_plant_until_resumed(session):
     session.toggle_pause()
     try:
-        time.sleep(0.2)  # a step under way finishes
+        assert _wait_for(lambda: session.holding)  # the step under way when it paused is done
         held = session.loop.plant.time
         time.sleep(0.3)
         assert session.loop.plant.time == held

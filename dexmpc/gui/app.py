@@ -104,6 +104,7 @@ class GuiSession:
         self._running = threading.Event()  # set: running; clear: paused
         self._running.set()
         self._step_once = threading.Event()
+        self._holding = threading.Event()  # set while the paused loop holds the plant still
         self._stop = False
         self._view_lock = threading.Lock()  # the view and the loop it shows, swapped as one on a switch
         self.view_updates = 0  # the 3D view's updates so far (benchmarks read it)
@@ -184,9 +185,13 @@ class GuiSession:
         if self._running.is_set():
             return 0.0
         t0 = wallclock.perf_counter()
-        while not self._running.is_set() and not self._step_once.is_set():
-            self._do_requests()
-            wallclock.sleep(HOLD_POLL_S)
+        self._holding.set()
+        try:
+            while not self._running.is_set() and not self._step_once.is_set():
+                self._do_requests()
+                wallclock.sleep(HOLD_POLL_S)
+        finally:
+            self._holding.clear()
         self._step_once.clear()
         self._clock = []  # the pause is no time the plant fell behind
         return wallclock.perf_counter() - t0
@@ -442,6 +447,11 @@ class GuiSession:
     @property
     def paused(self) -> bool:
         return not self._running.is_set()
+
+    @property
+    def holding(self) -> bool:
+        """Paused, and the control period under way when it paused is done: the plant stands still."""
+        return self._holding.is_set()
 
     def step(self) -> None:
         """Paused: advance one control period (1/30 s) and hold again."""
