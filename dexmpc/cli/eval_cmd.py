@@ -6,7 +6,9 @@
 
 Outputs in --out (see dexmpc.runtime.evaluate): results.json, eval.json, results.md and PNG plots; with
 more than one seed also summary.json (each metric's mean and 95 % interval over the seeds).
-Ctrl-C stops the running episodes, writes the finished ones' results and exits with 130. Any
+Results are saved after every episode; `--resume` keeps the finished episodes of the same evaluation in
+--out and runs the rest. Ctrl-C stops the running episodes, writes the finished ones' results and exits
+with 130. Any
 failed episode: the others' results are still written, each failure is listed on one line and the
 exit status is 1.
 """
@@ -24,9 +26,11 @@ from dexmpc.cli import EXIT_FAILED, EXIT_INTERRUPTED, PROG
 from dexmpc.cli.argtypes import duration_seconds, integer, seed
 from dexmpc.cli.planner_args import add_planner_arguments, planner_overrides
 from dexmpc.cli.plant_args import add_plant_arguments, plant_options
+from dexmpc.runtime.eval_resume import clear_series, finished_episodes, save_series
 from dexmpc.runtime.evaluate import (
     DEFAULT_EVAL_DURATION_S,
     EVAL_TASKS,
+    EvalOutcome,
     duration_text,
     machine_info,
     parse_tasks,
@@ -36,6 +40,7 @@ from dexmpc.runtime.evaluate import (
     run_episodes,
     summary_cell,
     write_outputs,
+    write_records,
 )
 from dexmpc.runtime.outputs import interrupts_held
 from dexmpc.runtime.over_seeds import parse_seeds
@@ -90,6 +95,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         help="weights TOML merged over TASK's defaults (rolling: all axes); repeat for several tasks",
     )
     parser.add_argument("--throws", metavar="N", type=integer(1), default=100, help="catching throws (default: 100)")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the episodes that the evaluation in --out finished (it must have planned the same episodes "
+        "with the same settings, on this MuJoCo version) and run the others; results are saved after every "
+        "episode, so a stopped or killed evaluation resumes where it was",
+    )
     add_planner_arguments(
         parser,
         title="planner (default: each task's; see docs/planners.md)",
@@ -130,8 +142,10 @@ def run(args: argparse.Namespace, episode_fn=None) -> int:
         planner=planner,
     )
     out = prepare_out(args.out)
-    workers = min(args.workers or os.cpu_count() or 1, len(specs))
     machine = machine_info()
+    finished = finished_episodes(out, specs, machine["mujoco"]) if args.resume else ({}, {})
+    left = len(specs) - len(finished[0])
+    workers = max(1, min(args.workers or os.cpu_count() or 1, left))
     settings = {
         "tasks": tasks,
         "duration_s": args.duration,
@@ -149,13 +163,28 @@ def run(args: argparse.Namespace, episode_fn=None) -> int:
         **({"planner": planner} if planner else {}),
         "weights": weights,
         "out": str(out),
+        **({"resumed_episodes": sorted(finished[0])} if finished[0] else {}),
     }
+    kept = f", {len(finished[0])} kept from the evaluation there" if finished[0] else ""
     print(
         f"{PROG}: eval: {len(specs)} episode(s) ({', '.join(s.name for s in specs)}), {workers} at a time, "
-        f"{settings['duration_text']} -> {out}",
+        f"{settings['duration_text']} -> {out}{kept}",
         file=sys.stderr,
         flush=True,
     )
+
+    def checkpoint(outcome: EvalOutcome, name: str) -> None:
+        """What has finished, on disk now: a killed evaluation keeps it, --resume reads it."""
+        with interrupts_held(deliver_after=True):
+            if name in outcome.series:
+                save_series(out, name, outcome.series[name])
+            write_records(out, outcome, settings, machine)
+
+    start = EvalOutcome(list(specs), dict(finished[0]), dict(finished[1]))
+    if not args.resume:
+        clear_series(out)  # an earlier evaluation's plot data must not pass for this one's
+    with interrupts_held(deliver_after=True):
+        write_records(out, start, settings, machine)  # this evaluation's plan, before any episode
 
     def on_done(name: str, entry: dict, finished: int, total: int) -> None:
         if "error" in entry:
@@ -168,7 +197,9 @@ def run(args: argparse.Namespace, episode_fn=None) -> int:
             )
         print(f"{PROG}: [{finished}/{total}] {name} {what}", file=sys.stderr, flush=True)
 
-    outcome = run_episodes(specs, workers=workers, on_done=on_done, episode_fn=episode_fn)
+    outcome = run_episodes(
+        specs, workers=workers, on_done=on_done, episode_fn=episode_fn, finished=finished, checkpoint=checkpoint
+    )
     with interrupts_held():  # a second Ctrl-C must not cut the result files short
         paths = write_outputs(out, outcome, settings, machine)
     if outcome.interrupted:

@@ -34,6 +34,7 @@ from dexmpc.media.plots import plot_ball_height, plot_rotation, plot_term_costs,
 from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.runtime.bench import machine_info as bench_machine_info
 from dexmpc.runtime.episode import file_planner, planner_settings, run_task
+from dexmpc.runtime.eval_resume import SERIES_DIR
 from dexmpc.runtime.outputs import check_output_path, write_json, write_text_atomic
 from dexmpc.runtime.over_seeds import SEED_SEPARATOR, seeded_name, summarize, summary_markdown
 from dexmpc.runtime.pool import WorkerPool
@@ -243,20 +244,28 @@ def run_episodes(
     workers: int | None = None,
     on_done: DoneCallback | None = None,
     episode_fn: EpisodeFn | None = None,
+    finished: tuple[Mapping[str, dict], Mapping[str, dict]] | None = None,
+    checkpoint: Callable[[EvalOutcome, str], None] | None = None,
 ) -> EvalOutcome:
     """Run every episode, `workers` at a time (default: CPU count), each in a worker process of a
     `WorkerPool`. A failing episode, or one whose worker dies, is recorded with its error and the
     others go on; on Ctrl-C the running ones are stopped and the outcome (``interrupted`` True)
-    holds the finished ones. episode_fn: a picklable module-level stand-in for `run_episode` (tests)."""
+    holds the finished ones. episode_fn: a picklable module-level stand-in for `run_episode` (tests).
+    finished: (results, plot data) of episodes already run (a resumed evaluation), kept, not run.
+    checkpoint: called with the outcome so far and the episode's name after each one finishes."""
     episode_fn = episode_fn or run_episode
     workers = max(1, int(workers or os.cpu_count() or 1))
     outcome = EvalOutcome(list(specs))
+    if finished is not None:
+        outcome.results.update(finished[0])
+        outcome.series.update(finished[1])
     start = wallclock.perf_counter()
-    queue = list(enumerate(specs))
+    queue = [(key, spec) for key, spec in enumerate(specs) if spec.name not in outcome.results]
     pool: WorkerPool | None = None
     try:
-        pool = WorkerPool(episode_fn, min(workers, max(1, len(specs))), describe=_error_text)
-        while queue or pool.in_flight:
+        if queue:  # a resumed evaluation may have nothing left to run
+            pool = WorkerPool(episode_fn, min(workers, len(queue)), describe=_error_text)
+        while pool is not None and (queue or pool.in_flight):
             while queue and pool.in_flight < pool.capacity:
                 pool.submit(*queue.pop(0))
             for done in pool.poll(1.0):
@@ -269,6 +278,8 @@ def run_episodes(
                 else:
                     entry = _failure(spec, done.error or "no message")
                 outcome.results[spec.name] = entry
+                if checkpoint is not None:
+                    checkpoint(outcome, spec.name)
                 if on_done is not None:
                     on_done(spec.name, entry, len(outcome.results), len(outcome.specs))
     except KeyboardInterrupt:
@@ -437,6 +448,12 @@ def results_markdown(outcome: EvalOutcome, settings: Mapping, machine: Mapping, 
         f"{machine.get('load_average_end')} at the end",
         f"- {machine.get('platform')}; Python {machine.get('python')}; MuJoCo {machine.get('mujoco')}",
         f"- wall time: {settings['wall_time_s']:.1f} s"
+        + (
+            f" for the episodes run this time; {', '.join(settings['resumed_episodes'])} kept from an earlier run "
+            "(`--resume`; their own wall times above)"
+            if settings.get("resumed_episodes")
+            else ""
+        )
         + ("; interrupted (Ctrl-C): unfinished episodes are missing" if outcome.interrupted else ""),
     ]
     if plots:
@@ -525,18 +542,42 @@ def prepare_out(out: str | Path) -> Path:
         raise ConfigError(f"cannot create {out}: {exc.strerror or exc}") from None
     for name in ("results.json", "eval.json", "results.md"):
         check_output_path(out / name, "results")
+    try:
+        (out / SERIES_DIR).mkdir(exist_ok=True)  # each finished episode's plot data (eval_resume)
+    except OSError as exc:
+        raise ConfigError(f"cannot create {out / SERIES_DIR}: {exc.strerror or exc}") from None
     return out
 
 
 def write_outputs(out: Path, outcome: EvalOutcome, settings: dict, machine: dict) -> dict[str, Path]:
     """results.json, eval.json, results.md and the plots in `out` (with more than one seed in
     settings["seeds"], also summary.json and an over-seeds section in results.md); returns the paths by kind."""
-    """results.json, eval.json, results.md and the plots in `out`; returns the paths by kind."""
+    machine = {**machine, "load_average_end": _load_average()}
+    settings = {**settings, "wall_time_s": outcome.wall_time_s}
+    plots = write_plots(out, outcome)
+    paths = write_records(out, outcome, settings, machine, plots)
+    text = results_markdown(outcome, settings, machine, plots)
+    seeds = settings.get("seeds") or []
+    if len(seeds) > 1:
+        summary = seeds_summary(outcome)
+        paths["summary.json"] = write_json(out / "summary.json", {"seeds": list(seeds), "episodes": summary})
+        text = _with_seeds_section(text, outcome, summary, seeds)
+    paths["results.md"] = write_text_atomic(out / "results.md", text)
+    for name in plots:
+        paths[name] = out / name
+    return paths
+
+
+def write_records(
+    out: Path, outcome: EvalOutcome, settings: dict, machine: dict, plots: Sequence[str] = ()
+) -> dict[str, Path]:
+    """results.json (the finished episodes' results) and eval.json (settings, machine, each
+    episode's spec and status), atomically: at the end, and after each episode as a checkpoint
+    that `--resume` reads (dexmpc/runtime/eval_resume.py)."""
     machine = {**machine, "load_average_end": _load_average()}
     settings = {**settings, "wall_time_s": outcome.wall_time_s}
     ordered = {s.name: outcome.results[s.name] for s in outcome.specs if s.name in outcome.results}
     paths = {"results.json": write_json(out / "results.json", ordered)}
-    plots = write_plots(out, outcome)
     episodes = {}
     for spec in outcome.specs:
         entry = outcome.results.get(spec.name)
@@ -554,18 +595,9 @@ def write_outputs(out: Path, outcome: EvalOutcome, settings: dict, machine: dict
         "machine": machine,
         "interrupted": outcome.interrupted,
         "episodes": episodes,
-        "plots": plots,
+        "plots": list(plots),
     }
     paths["eval.json"] = write_json(out / "eval.json", info)
-    text = results_markdown(outcome, settings, machine, plots)
-    seeds = settings.get("seeds") or []
-    if len(seeds) > 1:
-        summary = seeds_summary(outcome)
-        paths["summary.json"] = write_json(out / "summary.json", {"seeds": list(seeds), "episodes": summary})
-        text = _with_seeds_section(text, outcome, summary, seeds)
-    paths["results.md"] = write_text_atomic(out / "results.md", text)
-    for name in plots:
-        paths[name] = out / name
     return paths
 
 
