@@ -57,3 +57,24 @@ def test_temperature_stays_the_proposers():
 def test_bad_planner_input_is_one_line_with_exit_2(tmp_path, capsys, flags, message):
     assert main(["adapt", "rolling", "--provider", "offline", "--out", str(tmp_path / "o"), *flags]) == 2
     assert message in one_error_line(capsys.readouterr().err)
+
+
+@pytest.mark.parametrize(
+    ("planner", "words"),
+    [
+        ({}, "(Predictive Sampling\non the MuJoCo physics engine)"),
+        ({"name": "ps"}, "and executes the first action of the candidate with the lowest cost. The cost"),
+        ({"name": "mppi", "ess_fraction": 0.5}, "so that about 5 candidates carry the weight"),
+        ({"name": "mppi", "temperature": 3.0}, "with lambda = 3, and executes the first action of the weighted mean"),
+        ({"name": "cem", "num_elites": 4}, "(the cross-entropy method (CEM)\non the MuJoCo"),
+        ({"name": "cem", "num_elites": 4}, "takes the 4 candidates with the lowest costs"),
+    ],
+)
+def test_the_prompt_describes_the_sessions_planner(planner, words):
+    settings = AdaptSettings(task="rolling", description="roll", planner=planner)
+    assert words in Prompts(settings).system
+
+
+def test_an_mppi_prompt_does_not_say_the_lowest_cost_candidate_is_executed():
+    settings = AdaptSettings(task="rolling", description="roll", planner={"name": "mppi"})
+    assert "first action of the candidate with the lowest cost" not in Prompts(settings).system

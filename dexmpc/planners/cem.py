@@ -31,6 +31,13 @@ class CEMConfig(SamplingConfig):
         0.0, ge=0.0, lt=1.0, description="cem: share of the previous mean and std kept at each update"
     )
 
+    def describe(self) -> tuple[str, str]:
+        return (
+            "the cross-entropy method (CEM)",
+            f"takes the {self.num_elites} candidates with the lowest costs, executes the first action of their mean "
+            "and samples the next candidates around that mean with their spread",
+        )
+
     @field_validator("num_elites")
     @classmethod
     def _elites_within_k(cls, value: int, info: ValidationInfo) -> int:

@@ -34,6 +34,19 @@ class MPPIConfig(SamplingConfig):
         0.25, gt=0.0, le=1.0, description="mppi: the effective sample size lambda is adapted to, a share of K"
     )
 
+    def describe(self) -> tuple[str, str]:
+        if self.temperature is None:
+            carrying = self.ess_fraction * self.num_samples
+            share = f"lambda set anew each time so that about {carrying:.3g} candidates carry the weight"
+        else:
+            share = f"lambda = {self.temperature:g}"
+        return (
+            "MPPI",
+            f"weighs every candidate by exp(-(its cost - the lowest cost) / lambda), with {share}, and executes the "
+            "first action of the weighted mean of the candidates, which becomes the plan the next candidates are "
+            "sampled around",
+        )
+
 
 def mppi_weights(costs: np.ndarray, temperature: float) -> np.ndarray:
     """Normalised weights exp(-(J - min J) / lambda), 0 for non-finite J; uniform if all are non-finite."""

@@ -21,6 +21,12 @@ class PSConfig(SamplingConfig):
 
     name: Literal["ps"] = Field("ps", description="the planner: ps, mppi or cem")
 
+    def describe(self) -> tuple[str, str]:
+        return (
+            "Predictive Sampling",
+            "executes the first action of the candidate with the lowest cost",
+        )
+
 
 PlannerConfig = PSConfig  # the name from before the planners had a common base
 

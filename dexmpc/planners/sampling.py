@@ -78,6 +78,11 @@ class SamplingConfig(BaseModel):
     redraw_variants: bool = Field(False, description="draw new variants every planner iteration (else once)")
     nominal_variant: bool = Field(True, description="variant 0 is the planner's own model, unvaried")
 
+    def describe(self) -> tuple[str, str]:
+        """(the planner's name, how it turns the candidates' costs into the action it sends), in
+        plain words for people and for a vision-language model's prompt (the adapt loop)."""
+        raise NotImplementedError(f"planner {self.name!r} has no description")
+
     @field_validator("vary", mode="before")
     @classmethod
     def _ranges(cls, value: object) -> object:

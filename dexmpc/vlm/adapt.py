@@ -272,8 +272,11 @@ class Prompts:
         self.base_cost, planner = task_defaults(settings)
         timestep = SceneOptions().timestep
         s = settings
+        planner_name, planner_rule = planner.describe()
         self.system = render_prompt(
             "system.md",
+            planner_name=planner_name,
+            planner_rule=planner_rule,
             samples=planner.num_samples,
             knots=planner.num_knots,
             horizon=planner.horizon,
