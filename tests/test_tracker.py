@@ -199,6 +199,54 @@ def test_ballistic_filter_follows_a_falling_ball():
     assert np.linalg.norm(estimate.velocity - g * 0.59) < 0.05
 
 
+def _still_ball(capture: MarkerCapture, tracker: BallTracker, frames: int = 10) -> None:
+    for i in range(frames):
+        tracker.update(capture.capture(i / 100, CENTRE, IDENTITY))
+
+
+JUMP = np.array([0.08, 0.0, 0.0])  # farther than the gate (5 cm) from the ball
+
+
+def test_one_fit_far_from_the_track_is_held_back():
+    """A sphere through ghost points far from the ball: the filter leaves it out and predicts on."""
+    capture = MarkerCapture(CLEAN)
+    tracker = _tracker(capture)
+    _still_ball(capture, tracker)
+    estimate = tracker.update(capture.capture(0.1, CENTRE + JUMP, IDENTITY))
+    assert (estimate.fit is not None, estimate.held_back, estimate.stale) == (True, True, True)
+    assert np.linalg.norm(estimate.position - CENTRE) < 1e-3
+
+
+def test_the_track_goes_on_at_the_ball_after_a_held_back_fit():
+    capture = MarkerCapture(CLEAN)
+    tracker = _tracker(capture)
+    _still_ball(capture, tracker)
+    tracker.update(capture.capture(0.1, CENTRE + JUMP, IDENTITY))
+    estimate = tracker.update(capture.capture(0.11, CENTRE, IDENTITY))
+    assert (estimate.held_back, estimate.stale) == (False, False)
+    assert np.linalg.norm(estimate.velocity) < 0.05  # the far fit left no trace in the velocity
+
+
+def test_two_agreeing_far_fits_in_a_row_start_a_new_track_there():
+    """The ball itself moved (struck, or put back on the palm): the second fit starts a new track."""
+    capture = MarkerCapture(CLEAN)
+    tracker = _tracker(capture)
+    _still_ball(capture, tracker)
+    tracker.update(capture.capture(0.1, CENTRE + JUMP, IDENTITY))
+    estimate = tracker.update(capture.capture(0.11, CENTRE + JUMP, IDENTITY))
+    assert (estimate.held_back, estimate.stale) == (False, False)
+    assert np.linalg.norm(estimate.position - (CENTRE + JUMP)) < 1e-3
+
+
+def test_without_a_gate_every_fit_is_taken():
+    capture = MarkerCapture(CLEAN)
+    tracker = _tracker(capture, gate_m=None)
+    _still_ball(capture, tracker)
+    estimate = tracker.update(capture.capture(0.1, CENTRE + JUMP, IDENTITY))
+    assert (estimate.held_back, estimate.stale) == (False, False)
+    assert np.linalg.norm(estimate.position - CENTRE) > 0.5 * np.linalg.norm(JUMP)  # the filter followed it
+
+
 def test_frames_out_of_time_order_are_refused():
     capture = MarkerCapture(CLEAN)
     tracker = _tracker(capture)

@@ -38,6 +38,12 @@ class TrackerConfig(BaseModel):
     initial_speed_std_mps: float = Field(3.0, gt=0.0)
     gravity: Direction = (0.0, 0.0, 0.0)  # (0, 0, -9.81) for a ball in free flight
     reset_after_s: float = Field(0.25, gt=0.0)  # a fit after a longer gap starts a new track
+    # A fit farther than gate_m from the track's prediction is held back (the filter predicts on):
+    # with few real markers in view a sphere through ghost points fits now and then. confirm_fits
+    # held-back fits in a row, each within gate_m of the one before, are the ball itself (struck,
+    # or the track had started on a ghost): they start a new track. None: every fit is taken.
+    gate_m: float | None = Field(0.05, gt=0.0, le=1.0)
+    confirm_fits: int = Field(2, ge=1, le=100)
 
 
 @dataclass(frozen=True)
@@ -49,9 +55,9 @@ class SphereFit:
 
 @dataclass(frozen=True)
 class TrackEstimate:
-    """The tracker's answer at `time`. `stale`: the latest frame gave no fit, so position and velocity
-    are a prediction from the last fit, `age_s` old (0 when the latest frame fitted; inf and no
-    position before the first fit)."""
+    """The tracker's answer at `time`. `stale`: the latest frame gave no fit the filter took (none,
+    or one held back by the gate), so position and velocity are a prediction from the last fit,
+    `age_s` old (0 when the latest frame fitted; inf and no position before the first fit)."""
 
     time: float
     position: np.ndarray | None
@@ -59,6 +65,7 @@ class TrackEstimate:
     stale: bool
     age_s: float
     fit: SphereFit | None = None  # this frame's sphere fit (update() only)
+    held_back: bool = False  # this frame's fit was far from the track, and the filter left it out
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -174,6 +181,8 @@ class BallTracker:
         self._time = -math.inf  # time of the filter state
         self._last_fit_time = -math.inf
         self._stale = True
+        self._held: list[np.ndarray] = []  # the fits held back in a row, oldest first
+        self.held_back = 0  # fits held back so far
 
     # --- filter -------------------------------------------------------------------------------
 
@@ -206,11 +215,32 @@ class BallTracker:
         if t < self._time:
             raise ValueError(f"frame {frame.frame} at {t:g} s is older than the tracker's state ({self._time:g} s)")
         fit = fit_sphere(frame.points, self.radius, self.config, self.rng)
-        if fit is not None:
+        taken = fit is not None and self._passes_gate(t, fit.centre)
+        if taken:
             self._correct(t, fit.centre)
             self._time = self._last_fit_time = t
-        self._stale = fit is None
-        return self._estimate(t, fit)
+        self._stale = not taken
+        return self._estimate(t, fit, held_back=fit is not None and not taken)
+
+    def _passes_gate(self, t: float, centre: np.ndarray) -> bool:
+        """Whether the filter takes this fit (TrackerConfig.gate_m); a fit that starts a new track
+        passes, with the old track dropped."""
+        cfg = self.config
+        if cfg.gate_m is None or self._state is None or t - self._last_fit_time > cfg.reset_after_s:
+            self._held.clear()
+            return True
+        if np.linalg.norm(centre - self._predicted(t)[0][0]) <= cfg.gate_m:
+            self._held.clear()
+            return True
+        if self._held and np.linalg.norm(centre - self._held[-1]) > cfg.gate_m:
+            self._held.clear()  # not the same thing as the fits held back before it
+        self._held.append(centre)
+        if len(self._held) >= cfg.confirm_fits:
+            self._held.clear()
+            self._state = None  # _correct starts a new track at this fit
+            return True
+        self.held_back += 1
+        return False
 
     def estimate_at(self, t: float) -> TrackEstimate:
         """The filter's state predicted to time `t` (not before the last frame); the filter is not changed."""
@@ -218,8 +248,8 @@ class BallTracker:
             raise ValueError(f"cannot estimate at {t:g} s, before the tracker's state ({self._time:g} s)")
         return self._estimate(float(t), None)
 
-    def _estimate(self, t: float, fit: SphereFit | None) -> TrackEstimate:
+    def _estimate(self, t: float, fit: SphereFit | None, held_back: bool = False) -> TrackEstimate:
         if self._state is None:
-            return TrackEstimate(t, None, None, True, math.inf, fit)
+            return TrackEstimate(t, None, None, True, math.inf, fit, held_back)
         state, _ = self._predicted(t)
-        return TrackEstimate(t, state[0], state[1], self._stale, t - self._last_fit_time, fit)
+        return TrackEstimate(t, state[0], state[1], self._stale, t - self._last_fit_time, fit, held_back)
