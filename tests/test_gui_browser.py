@@ -39,11 +39,12 @@ def _free_port() -> int:
         return probe.getsockname()[1]
 
 
-def _wait_for(condition, what: str) -> None:
+def _wait_for(condition, what: str, state=None) -> None:
+    """Poll `condition` until WAIT_S; `state()` says what the session was doing, for the failure."""
     end = time.monotonic() + WAIT_S
     while not condition():
         if time.monotonic() > end:
-            raise AssertionError(f"gave up after {WAIT_S} s waiting for {what}")
+            raise AssertionError(f"gave up after {WAIT_S} s waiting for {what}" + (f" ({state()})" if state else ""))
         time.sleep(0.1)
 
 
@@ -96,8 +97,14 @@ def test_the_canvas_draws_the_scene(browser) -> None:
 def test_the_view_changes_as_the_plant_moves(browser, session) -> None:
     _wait_for(lambda: _drawn(browser), "the hand drawn on the canvas")
     before = _canvas(browser)
+    updates = session.view_updates
     session.request_replace_ball()  # the ball goes back to the palm (and the hand moves on)
-    _wait_for(lambda: np.abs(_canvas(browser) - before).mean() > 0.5, "the view to change")
+
+    def state() -> str:
+        return (f"view updates {updates} -> {session.view_updates}, plant t = {session.loop.plant.time:.2f} s, "
+                f"message {session.message!r}, error {session.error!r}")
+
+    _wait_for(lambda: np.abs(_canvas(browser) - before).mean() > 0.5, "the view to change", state)
 
 
 def test_a_weight_typed_in_the_browser_reaches_the_planner(browser, session) -> None:
