@@ -8,8 +8,6 @@ MuJoCo version, and runs only the others (failed ones run again).
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -18,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from dexmpc.cost.weights import ConfigError
-from dexmpc.runtime.outputs import to_jsonable
+from dexmpc.runtime.outputs import atomic_target, to_jsonable
 
 SERIES_DIR = "series"
 _TERM = "terms."  # an npz key of one cost term's series
@@ -27,7 +25,7 @@ _META = "meta"  # the npz key of the numbers and words (a target height, the axi
 
 def save_series(out: Path, name: str, series: Mapping[str, Any]) -> Path:
     """One episode's plot data (arrays, the drop times, a dict of term series, numbers and words)
-    as ``out/series/NAME.npz``, written atomically."""
+    as ``out/series/NAME.npz``, written atomically; ConfigError (one line) if it cannot be."""
     arrays: dict[str, np.ndarray] = {}
     meta: dict[str, Any] = {}
     for key, value in series.items():
@@ -38,17 +36,13 @@ def save_series(out: Path, name: str, series: Mapping[str, Any]) -> Path:
         else:
             arrays[key] = np.asarray(value, dtype=float)
     arrays[_META] = np.asarray(json.dumps(meta))
-    folder = out / SERIES_DIR
-    folder.mkdir(exist_ok=True)
-    path = folder / f"{name}.npz"
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.", suffix=".npz")
+    path = out / SERIES_DIR / f"{name}.npz"
     try:
-        with os.fdopen(fd, "wb") as handle:
+        path.parent.mkdir(exist_ok=True)
+        with atomic_target(path) as tmp, open(tmp, "wb") as handle:
             np.savez_compressed(handle, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    except OSError as exc:
+        raise ConfigError(f"cannot write {path}: {exc.strerror or exc}") from None
     return path
 
 

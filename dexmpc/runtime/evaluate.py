@@ -552,10 +552,9 @@ def prepare_out(out: str | Path) -> Path:
 def write_outputs(out: Path, outcome: EvalOutcome, settings: dict, machine: dict) -> dict[str, Path]:
     """results.json, eval.json, results.md and the plots in `out` (with more than one seed in
     settings["seeds"], also summary.json and an over-seeds section in results.md); returns the paths by kind."""
-    machine = {**machine, "load_average_end": _load_average()}
-    settings = {**settings, "wall_time_s": outcome.wall_time_s}
+    settings, machine = _stamped(outcome, settings, machine)
     plots = write_plots(out, outcome)
-    paths = write_records(out, outcome, settings, machine, plots)
+    paths = _write_records(out, outcome, settings, machine, plots)
     text = results_markdown(outcome, settings, machine, plots)
     seeds = settings.get("seeds") or []
     if len(seeds) > 1:
@@ -568,14 +567,24 @@ def write_outputs(out: Path, outcome: EvalOutcome, settings: dict, machine: dict
     return paths
 
 
+def _stamped(outcome: EvalOutcome, settings: dict, machine: dict) -> tuple[dict, dict]:
+    """The settings with the wall time so far and the machine with the load now."""
+    return {**settings, "wall_time_s": outcome.wall_time_s}, {**machine, "load_average_end": _load_average()}
+
+
 def write_records(
     out: Path, outcome: EvalOutcome, settings: dict, machine: dict, plots: Sequence[str] = ()
 ) -> dict[str, Path]:
     """results.json (the finished episodes' results) and eval.json (settings, machine, each
     episode's spec and status), atomically: at the end, and after each episode as a checkpoint
     that `--resume` reads (dexmpc/runtime/eval_resume.py)."""
-    machine = {**machine, "load_average_end": _load_average()}
-    settings = {**settings, "wall_time_s": outcome.wall_time_s}
+    return _write_records(out, outcome, *_stamped(outcome, settings, machine), plots)
+
+
+def _write_records(
+    out: Path, outcome: EvalOutcome, settings: dict, machine: dict, plots: Sequence[str]
+) -> dict[str, Path]:
+    """`write_records` with settings and machine already stamped (`_stamped`)."""
     ordered = {s.name: outcome.results[s.name] for s in outcome.specs if s.name in outcome.results}
     paths = {"results.json": write_json(out / "results.json", ordered)}
     episodes = {}
