@@ -14,7 +14,8 @@ from conftest import one_error_line
 from dexmpc.cli.main import main
 from dexmpc.estimation.offset import measure_ball_offset
 from dexmpc.estimation.shadow import ShadowEstimator
-from dexmpc.models.scene import build_scene
+from dexmpc.models.p0_params import HandParams
+from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.plants.sim import SimPlant
 from dexmpc.plants.twin import PlantSpec, build_plant
 from dexmpc.runtime.episode import run_task
@@ -46,6 +47,13 @@ def test_the_offset_measured_under_a_higher_model_resting_point_is_its_height(sc
     """The planner's model rests the ball RAISED_MM higher on its palm than the plant does."""
     up = scene.hand_to_world @ np.array([0.0, 0.0, RAISED_MM / 1000])
     raised = replace(scene, ball_rest_pos=scene.ball_rest_pos + up)
+    offset = measure_ball_offset(_gauge(scene, raised), raised)
+    np.testing.assert_allclose(offset, [0.0, 0.0, RAISED_MM / 1000], atol=1e-3)
+
+
+def test_the_offset_measured_under_a_raised_palm_is_its_height(scene):
+    """The planner's palm (HandParams.palm_z_offset) RAISED_MM higher than the plant's."""
+    raised = build_scene(SceneOptions(hand_params=HandParams(palm_z_offset=RAISED_MM / 1000)))
     offset = measure_ball_offset(_gauge(scene, raised), raised)
     np.testing.assert_allclose(offset, [0.0, 0.0, RAISED_MM / 1000], atol=1e-3)
 

@@ -10,6 +10,7 @@ import pytest
 from conftest import one_error_line
 
 from dexmpc.calibration.log import load_log
+from dexmpc.calibration.replay import initial_states, log_windows
 from dexmpc.cli.main import main
 from dexmpc.models.p0_params import HandParams
 from dexmpc.models.scene import SceneOptions, build_scene
@@ -98,6 +99,26 @@ def test_a_knuckle_offset_moves_the_finger_bases():
 
     moved = base(replace(HandParams(), knuckle_x_offset=0.01)) - base(HandParams())
     assert np.allclose(moved, [0.01, 0.0, 0.0])
+
+
+def test_a_log_measures_the_ball_from_the_drawings_palm_point_on_a_raised_palm(tmp_path):
+    """Planning on (and playing) a palm 10 mm higher, the ball at rest is logged 10 mm up."""
+    params, path = tmp_path / "raised.toml", tmp_path / "raised.npz"
+    params.write_text("[hand]\npalm_z_offset = 0.010\n")
+    assert _run("--duration", "0.1", "--hand-params", str(params), "--log", str(path)) == 0
+    assert load_log(path).ball_pos[0][2] == pytest.approx(0.010, abs=1e-3)  # placed within +-3 mm in x, y
+
+
+def test_a_logged_position_is_one_point_whatever_the_candidates_palm(perturbed_log):
+    """Replay puts a logged ball at the same world point on a candidate whose palm moved."""
+    windows = log_windows(load_log(perturbed_log), 0.25)
+    moved = SceneOptions(hand_params=replace(HandParams(), palm_z_offset=0.012, palm_tilt_deg=20.0))
+    balls = []
+    for options in (SceneOptions(), moved):
+        scene = build_scene(options)
+        adr = 1 + scene.ball_qpos.start  # a state is [time, qpos, ...]
+        balls.append(initial_states(scene, windows)[:, adr : adr + 3])
+    np.testing.assert_allclose(balls[0], balls[1], atol=1e-12)
 
 
 def test_hand_params_at_their_defaults_give_bit_identical_metrics(tmp_path):

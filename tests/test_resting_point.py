@@ -12,17 +12,20 @@ import mujoco
 import numpy as np
 import pytest
 
+from dexmpc.models.p0_params import HandParams
 from dexmpc.models.scene import Scene, SceneOptions, build_scene
 
 PENETRATION_ALLOWED = 0.001  # m: a contact may be this deep at the resting point, no deeper
 TOUCH_WITHIN = 0.002  # m: the ball rests this close to the hand (the scene lifts it by 1 mm)
-SCENES = ("ours", "ours_arm", "official", "official_arm")
+SCENES = ("ours", "ours_arm", "ours_calibrated", "official", "official_arm")
+# a palm as a calibration from tracked-ball logs placed it (docs/calibration.md): higher and tilted
+CALIBRATED = HandParams(palm_tilt_deg=21.6, palm_z_offset=0.0147, knuckle_x_offset=0.0157, knuckle_z_offset=-0.0026)
 
 
 @pytest.fixture(scope="module", params=SCENES)
 def scene(request: pytest.FixtureRequest) -> Scene:
     name = request.param
-    options = {"arm": name.endswith("_arm")}
+    options = {"arm": name.endswith("_arm"), "hand_params": CALIBRATED if name.endswith("_calibrated") else None}
     if name.startswith("official"):
         # skips (tests/conftest.py) when ../shared does not have the MJCF
         path: Path = request.getfixturevalue("official_model_path")

@@ -128,7 +128,8 @@ def test_geometric_variations_match_our_models_own_parameters(scene):
     built = build_scene(SceneOptions(hand_params=params)).model
     np.testing.assert_allclose(model.geom_pos, built.geom_pos, atol=1e-6)  # the XML writes 6 digits
     np.testing.assert_allclose(model.geom_quat, built.geom_quat, atol=1e-6)
-    np.testing.assert_allclose(model.body_pos, built.body_pos, atol=1e-6)
+    hand = [b for b in range(model.nbody) if b != model.body("ball").id]  # a variant keeps the ball's target
+    np.testing.assert_allclose(model.body_pos[hand], built.body_pos[hand], atol=1e-6)
 
 
 def test_ranges_parse_from_text():

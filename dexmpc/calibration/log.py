@@ -1,8 +1,9 @@
 """The run log `dexmpc run --log FILE.npz` writes and `dexmpc calibrate` reads.
 
 One row per control step (30 Hz): the plant's time, the command sent, the observed ball position in
-the hand frame (relative to the palm's ``ball_target`` site, as the ``ball_pos`` sensor; NaN where
-nothing was observed) and, where the plant gives them, the actuated joints' positions and velocities.
+the hand frame (from the reference point above the drawing's palm, `Scene.reference_rest_pos`: the
+``ball_target`` site, the ``ball_pos`` sensor's origin, unless a calibration moved the palm; NaN
+where nothing was observed) and, where the plant gives them, the actuated joints' positions and velocities.
 `segment` numbers the stretches of continuous motion: it goes up where the plant was re-posed or the
 ball put back, and a replay never spans two segments.
 
@@ -67,7 +68,7 @@ class LogRecorder:
         rows = self._rows
         rows["time"].append(float(time))
         rows["ctrl"].append(np.array(ctrl, dtype=float))
-        rows["ball_pos"].append(np.array(ball, dtype=float))
+        rows["ball_pos"].append(np.array(ball, dtype=float) + self.scene.target_from_reference)
         rows["segment"].append(float(self._segment))
         if obs.sensordata is None:
             self._joints = False

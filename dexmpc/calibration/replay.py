@@ -6,7 +6,9 @@ observed positions, orientation unknown so the identity, spin as if rolling on t
 is near its resting height, else zero) the logged commands are replayed for `window` seconds, all
 windows batched in one `mujoco.rollout` call (one model, many initial states). The error is the mean
 distance (mm) of the predicted ball position to the observed one at the logged steps of the window.
-Positions are in the hand frame relative to the ball target, so each model measures from its own.
+Positions are in the hand frame from the reference point (`Scene.reference_rest_pos`), which no
+candidate's palm parameters move, so every candidate is measured from the point the log was; "near
+its resting height" is near the candidate's own (its palm may sit higher or lower).
 """
 
 from __future__ import annotations
@@ -100,15 +102,15 @@ def initial_states(scene: Scene, windows: Windows) -> np.ndarray:
     rel_vel = (log.ball_pos[starts + 1] - log.ball_pos[starts - 1]) / dt
     radius = scene.options.ball_radius
     spin = np.cross(np.array([0.0, 0.0, 1.0]), rel_vel) / radius
-    spin[np.abs(rel[:, 2]) > ROLLING_HEIGHT_M] = 0.0
-    rotation = scene.hand_to_world
+    spin[np.abs(rel[:, 2] - scene.target_from_reference[2]) > ROLLING_HEIGHT_M] = 0.0
+    rotation, reference = scene.hand_to_world, scene.reference_rest_pos
     base_qpos = data.qpos.copy()
     states = np.empty((len(starts), mujoco.mj_stateSize(model, STATE_SPEC)))
     ball_q, ball_v = scene.ball_qpos, scene.ball_qvel
     for j in range(len(starts)):
         data.qpos[:] = base_qpos + qpos_basis @ q[j]
         data.qvel[:] = qvel_basis @ qd[j]
-        data.qpos[ball_q] = np.concatenate([scene.ball_rest_pos + rotation @ rel[j], [1.0, 0.0, 0.0, 0.0]])
+        data.qpos[ball_q] = np.concatenate([reference + rotation @ rel[j], [1.0, 0.0, 0.0, 0.0]])
         data.qvel[ball_v] = np.concatenate([rotation @ rel_vel[j], rotation @ spin[j]])  # identity orientation
         data.time = log.time[starts[j]]
         states[j] = get_state(model, data)
@@ -143,7 +145,7 @@ def predict(scene: Scene, windows: Windows, nthread: int = 1) -> np.ndarray:
     states, _ = rollout.rollout(model, datas, x0, controls)
     adr = 1 + scene.ball_qpos.start  # the state is [time, qpos, ...]
     ball = np.take_along_axis(states, sample[:, :, None], axis=1)[:, :, adr : adr + 3]
-    return (ball - scene.ball_rest_pos) @ scene.hand_to_world  # world -> hand frame, per row
+    return (ball - scene.reference_rest_pos) @ scene.hand_to_world  # world -> hand frame, per row
 
 
 def errors_mm(predicted: np.ndarray, windows: Windows) -> np.ndarray:

@@ -13,14 +13,17 @@ class HandSpec:
     """An uncompiled hand whose root body hangs off the world.
 
     `root_to_hand` rotates root-body coordinates into the hand frame (see p0_params); the scene
-    turns the root by it and then by the mount tilt. `palm_center` is the palm surface point under
-    the ball's optimal position, in hand-frame coordinates.
+    turns the root by it and then by the mount tilt. `palm_center` is where the ball rests, in
+    hand-frame coordinates: the centre of a ball lowered onto the palm over its optimal point, less
+    the ball's radius in z. `reference` is the hand-frame point logs and calibrations measure the
+    ball from, the same whatever a calibration made of the palm (None: `palm_center`).
     """
 
     spec: mujoco.MjSpec
     root: str
     root_to_hand: np.ndarray
     palm_center: np.ndarray
+    reference: np.ndarray | None = None
 
     def add_hand_site(self, name: str, pos_in_hand: np.ndarray, **kwargs: object) -> mujoco.MjsSite:
         """A site on the root body whose frame is the hand frame."""

@@ -227,8 +227,20 @@ def hand_xml(p: HandParams | None = None) -> str:
 </mujoco>"""
 
 
-def hand_spec(p: HandParams | None = None) -> HandSpec:
-    """Our P0 hand, ready for the scene builder."""
+def resting_center(p: HandParams, ball_radius: float) -> np.ndarray:
+    """Where a ball of `ball_radius` lowered onto the palm over palm_center_x rests: its centre less
+    the radius in z, hand frame. The drawing's flat palm gives (palm_center_x, 0, 0); a tilted palm
+    surface through (palm_center_x, 0, palm_z_offset) holds the centre r / cos(tilt) above it."""
+    if not (p.palm_tilt_deg or p.palm_z_offset):
+        return np.array([p.palm_center_x, 0.0, 0.0])
+    lift = ball_radius / math.cos(math.radians(p.palm_tilt_deg)) - ball_radius
+    return np.array([p.palm_center_x, 0.0, p.palm_z_offset + lift])
+
+
+def hand_spec(p: HandParams | None, ball_radius: float) -> HandSpec:
+    """Our P0 hand, ready for the scene builder: the ball rests on its palm as `p` places the palm,
+    and is measured from the drawing's palm point wherever that is."""
     p = p or HandParams()
-    palm_center = np.array([p.palm_center_x, 0.0, 0.0])
-    return HandSpec(mujoco.MjSpec.from_string(hand_xml(p)), "hand", np.eye(3), palm_center)
+    reference = np.array([p.palm_center_x, 0.0, 0.0])
+    spec = mujoco.MjSpec.from_string(hand_xml(p))
+    return HandSpec(spec, "hand", np.eye(3), resting_center(p, ball_radius), reference)

@@ -59,7 +59,8 @@ class HandParams:
     # Offsets a calibration may fit (docs/calibration.md); zero is the real hand's drawing. The palm
     # surface turns about the hand's y axis through its point under the ball target (palm_center_x),
     # + sloping down toward the fingers; it and the knuckle strip move by their offsets, the finger
-    # bases with the knuckles and the thumb base by its own. The hand frame and the ball target stay.
+    # bases with the knuckles and the thumb base by its own. The ball's target moves onto the palm
+    # (p0_hand.resting_center); the hand frame, and the point logs measure the ball from, stay.
     palm_tilt_deg: float = 0.0
     palm_z_offset: float = 0.0
     knuckle_x_offset: float = 0.0

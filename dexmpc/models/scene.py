@@ -61,6 +61,9 @@ class Scene:
     ball_qvel: slice = field(default_factory=lambda: slice(0))
     ball_rest_pos: np.ndarray = field(default_factory=lambda: np.zeros(3))  # world frame
     hand_to_world: np.ndarray = field(default_factory=lambda: np.eye(3))  # rotation, hand -> world
+    # hand frame: the ball's target (ball_target, ball_rest_pos) from the point logs measure it from;
+    # zero unless a calibration moved the palm (models/hand_spec.py `reference`)
+    target_from_reference: np.ndarray = field(default_factory=lambda: np.zeros(3))
     arm_home: np.ndarray = field(default_factory=lambda: np.zeros(0))  # arm actuator commands at rest
     hand_origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
     floor_z: float = -FLOOR_DEPTH  # world height of the floor's surface
@@ -143,6 +146,11 @@ class Scene:
         data.qpos[self.ball_qpos] = np.concatenate([pos, quat])
         data.qvel[self.ball_qvel] = 0.0
 
+    @property
+    def reference_rest_pos(self) -> np.ndarray:
+        """World position of the point logs measure the ball from (the hand at home)."""
+        return self.ball_rest_pos - self.hand_to_world @ self.target_from_reference
+
     def sensor(self, sensordata: np.ndarray, name: str) -> np.ndarray:
         """A named sensor's values from (..., nsensordata) arrays."""
         return sensordata[..., self.sensors[name]]
@@ -156,7 +164,7 @@ def _tilt_quat(tilt_deg: float) -> np.ndarray:
 
 def _hand(options: SceneOptions) -> HandSpec:
     if options.hand == "ours":
-        hand = hand_spec(options.hand_params)
+        hand = hand_spec(options.hand_params, options.ball_radius)
     elif options.hand == "official":
         if not options.model_path:
             raise ModelLoadError("--model official needs --model-path PATH to faive_hand.xml")
@@ -187,7 +195,7 @@ def build_scene(options: SceneOptions | None = None) -> Scene:
     mounted = np.zeros(4)
     mujoco.mju_mulQuat(mounted, tilt, root_quat)
     spec.body(hand.root).quat = mounted
-    target_local = _add_ball_target(hand, options)
+    target_local, to_target = _add_ball_target(hand, options)
 
     hand_to_world = np.zeros(9)
     mujoco.mju_quat2Mat(hand_to_world, tilt)
@@ -200,7 +208,7 @@ def build_scene(options: SceneOptions | None = None) -> Scene:
     _add_sensors(spec)
     model = _compile(spec)
 
-    scene = Scene(model=model, options=options, ball_rest_pos=rest, hand_to_world=hand_to_world)
+    scene = Scene(model, options, ball_rest_pos=rest, hand_to_world=hand_to_world, target_from_reference=to_target)
     _locate(scene)
     return scene
 
@@ -221,7 +229,7 @@ def _build_arm_scene(options: SceneOptions, hand: HandSpec) -> Scene:
     root = hand.spec.body(hand.root)
     root.quat = _mat_quat(hand.root_to_hand)  # the mount site's frame is the hand frame
     root.gravcomp = 1.0  # the arm's controller carries the hand's weight (not the fingers')
-    _add_ball_target(hand, options)
+    _, target_from_reference = _add_ball_target(hand, options)
     panda.attach_hand(arm, hand.spec)
 
     ball = _add_ball(spec, options, np.zeros(3))
@@ -255,6 +263,7 @@ def _build_arm_scene(options: SceneOptions, hand: HandSpec) -> Scene:
         options=options,
         ball_rest_pos=rest,
         hand_to_world=hand_to_world,
+        target_from_reference=target_from_reference,
         arm_home=arm_home,
         hand_origin=origin,
         floor_z=ARM_FLOOR_Z,
@@ -304,11 +313,14 @@ def _add_floor(spec: mujoco.MjSpec, pos: list[float]) -> None:
     )
 
 
-def _add_ball_target(hand: HandSpec, options: SceneOptions) -> np.ndarray:
-    """The ball's optimal point on the palm, a site in the hand frame; returns its hand-frame position."""
-    target_local = hand.palm_center + np.array([0.0, 0.0, options.ball_radius + 0.001])
+def _add_ball_target(hand: HandSpec, options: SceneOptions) -> tuple[np.ndarray, np.ndarray]:
+    """The ball's optimal point on the palm, a site in the hand frame; returns its hand-frame position
+    and its offset from the reference point (HandSpec.reference)."""
+    lift = np.array([0.0, 0.0, options.ball_radius + 0.001])
+    target_local = hand.palm_center + lift
     hand.add_hand_site("ball_target", target_local, size=[0.003, 0, 0], rgba=[0, 1, 0, 0.5])
-    return target_local
+    reference = hand.palm_center if hand.reference is None else hand.reference
+    return target_local, target_local - (reference + lift)
 
 
 def _add_ball(spec: mujoco.MjSpec, options: SceneOptions, pos: np.ndarray) -> mujoco.MjsBody:
