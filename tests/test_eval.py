@@ -98,6 +98,17 @@ def test_eval_writes_results_markdown_and_plots(tmp_path, capsys):
     assert "flipping" in capsys.readouterr().out
 
 
+def test_eval_plans_every_episode_on_the_calibrated_model(tmp_path):
+    params = tmp_path / "params.toml"
+    params.write_text("[hand]\npalm_z_offset = 0.005\n")
+    out = tmp_path / "out"
+    argv = ["eval", "--tasks", "rolling", "--duration", "0.1", "--workers", "1", "--hand-params", str(params)]
+    assert main([*argv, "--out", str(out)]) == 0
+    results = json.loads((out / "results.json").read_text())
+    palms = {name: entry["config"]["hand_params"]["hand"]["palm_z_offset"] for name, entry in results.items()}
+    assert palms == dict.fromkeys(ROLLING, 0.005)
+
+
 # --- user errors ------------------------------------------------------------------------------
 
 
@@ -112,6 +123,7 @@ def test_eval_writes_results_markdown_and_plots(tmp_path, capsys):
         (["eval", "--duration", "0"], "--duration"),
         (["eval", "--workers", "0"], "--workers"),
         (["eval", "--throws", "x"], "--throws"),
+        (["eval", "--tasks", "rolling", "--hand-params", "/no/such/params.toml"], "params.toml"),
     ],
 )
 def test_eval_user_errors(argv, fragment, capsys, tmp_path):

@@ -20,7 +20,7 @@ from rich.table import Table
 
 from dexmpc.cli import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, PROG
 from dexmpc.cli.argtypes import duration_seconds, integer, interval, lookahead, seed
-from dexmpc.cli.plant_args import add_marker_arguments, ball_offset, marker_values
+from dexmpc.cli.plant_args import add_hand_params_argument, add_marker_arguments, ball_offset, marker_values
 from dexmpc.cost.weights import ConfigError
 from dexmpc.hardware.errors import HardwareError, HardwareFailure
 from dexmpc.hardware.session import (
@@ -108,7 +108,7 @@ def _add_loop_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=duration_seconds, default=60.0, help="seconds (default: 60)")
     parser.add_argument("--seed", type=seed, default=0, help="planner seed (default: 0)")
     parser.add_argument("--weights", metavar="FILE", help="weights TOML merged over the task's defaults")
-    parser.add_argument("--hand-params", metavar="FILE", help="plan on our model with these calibrated parameters")
+    add_hand_params_argument(parser)
     parser.add_argument("--json", metavar="PATH", help="write the result as JSON")
     parser.add_argument(
         "--log",

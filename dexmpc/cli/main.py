@@ -186,12 +186,6 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--model-path", metavar="PATH", help="the official P0 MJCF (faive_hand.xml)")
     run.add_argument("--weights", metavar="FILE", help="weights TOML merged over the task's defaults")
     run.add_argument(
-        "--hand-params",
-        metavar="FILE",
-        help="plan on our model with these parameters (a TOML as `dexmpc calibrate --out` writes; "
-        "see docs/calibration.md)",
-    )
-    run.add_argument(
         "--log",
         metavar="FILE.npz",
         help="write the run log `dexmpc calibrate` reads: commands, observed ball, joint measurements",
@@ -452,7 +446,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
         viewer=args.viewer,
         **plant,
         video_path=args.video,
-        hand_params=args.hand_params,
         log_path=args.log,
         lookahead=args.lookahead,
     )

@@ -1,9 +1,10 @@
-"""The plant and sensing flags `run` and `eval` share: which hand the controller acts on and what
-it measures (issue 17)."""
+"""The plant and sensing flags `run`, `eval`, `search` and `gui` share: which hand the controller
+acts on, what it measures (issue 17) and the calibrated model it plans on (issue 19)."""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -70,6 +71,16 @@ def add_plant_arguments(parser: argparse.ArgumentParser) -> None:
         "(docs/plants.md; default: none)",
     )
     add_marker_arguments(group, when="with --feedback markers: ")
+    add_hand_params_argument(group)
+
+
+def add_hand_params_argument(group: argparse._ActionsGroup | argparse.ArgumentParser) -> None:
+    group.add_argument(
+        "--hand-params",
+        metavar="FILE",
+        help="plan on our model with these parameters (a TOML as `dexmpc calibrate --out` writes; "
+        "see docs/calibration.md)",
+    )
 
 
 def ball_offset(text: str) -> tuple[float, float, float] | str:
@@ -107,8 +118,8 @@ def marker_values(args: argparse.Namespace) -> dict[str, float]:
 
 
 def plant_options(args: argparse.Namespace) -> dict[str, Any]:
-    """RunSpec keyword arguments (plant, feedback, joint_feedback) from the flags; ConfigError
-    (one line) for flags that do not go together."""
+    """RunSpec keyword arguments (plant, feedback, joint_feedback, ball_offset, hand_params) from
+    the flags; ConfigError (one line) for flags that do not go together."""
     marker_values_given = marker_values(args)
     if marker_values_given and args.feedback != "markers":
         flags = ", ".join(f"--{f.replace('_', '-')}" for f in MARKER_FLAGS if getattr(args, f, None) is not None)
@@ -130,4 +141,6 @@ def plant_options(args: argparse.Namespace) -> dict[str, Any]:
         "feedback": args.feedback,
         "joint_feedback": JOINT_FEEDBACK[args.joint_feedback],
         "ball_offset": args.ball_offset,
+        # absolute: an evaluation's workers, and a resumed evaluation elsewhere, name the same file
+        "hand_params": None if args.hand_params is None else str(Path(args.hand_params).expanduser().resolve()),
     }

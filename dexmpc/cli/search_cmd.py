@@ -4,7 +4,7 @@
                        [--seeds N] [--workers N] [--ray ADDRESS] [--storage URL] [--study NAME]
                        [--out DIR] [--eval-timeout S] [--axis AXIS] [--task-option K=V] [--retry-failed]
                        [--planner ps|mppi|cem] [planner settings] [--first-seed N]
-                       [plant and sensing flags, as on `dexmpc run`] [--hand-params FILE]
+                       [plant and sensing flags, as on `dexmpc run`, --hand-params FILE among them]
 
 Running the same command again resumes the search (see dexmpc.tuning.search).
 """
@@ -129,11 +129,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "parameters; see docs/planners.md)",
     )
     add_plant_arguments(search)
-    search.add_argument(
-        "--hand-params",
-        metavar="FILE",
-        help="plan on our model with these parameters (a TOML as `dexmpc calibrate --out` writes)",
-    )
     search.set_defaults(func=run)
     return search
 
@@ -185,7 +180,7 @@ def run(args: argparse.Namespace) -> int:
         planner=planner_overrides(args),
         first_seed=args.first_seed,
         # a twin plant, the paper's sensing, a calibrated model: tuning where the controller will run
-        environment=environment_record(**plant_options(args), hand_params=args.hand_params),
+        environment=environment_record(**plant_options(args)),
     )
 
     stderr = Console(stderr=True)
