@@ -7,8 +7,8 @@ is near its resting height, else zero) the logged commands are replayed for `win
 windows batched in one `mujoco.rollout` call (one model, many initial states). The error is the mean
 distance (mm) of the predicted ball position to the observed one at the logged steps of the window.
 Positions are in the hand frame from the reference point (`Scene.reference_rest_pos`), which no
-candidate's palm parameters move, so every candidate is measured from the point the log was; "near
-its resting height" is near the candidate's own (its palm may sit higher or lower).
+candidate's palm parameters move, so every candidate is measured from the point the log was (and
+"near its resting height" is near the reference's, for every candidate alike).
 """
 
 from __future__ import annotations
@@ -102,7 +102,7 @@ def initial_states(scene: Scene, windows: Windows) -> np.ndarray:
     rel_vel = (log.ball_pos[starts + 1] - log.ball_pos[starts - 1]) / dt
     radius = scene.options.ball_radius
     spin = np.cross(np.array([0.0, 0.0, 1.0]), rel_vel) / radius
-    spin[np.abs(rel[:, 2] - scene.target_from_reference[2]) > ROLLING_HEIGHT_M] = 0.0
+    spin[np.abs(rel[:, 2]) > ROLLING_HEIGHT_M] = 0.0  # the reference's height (a candidate's own fitted worse)
     rotation, reference = scene.hand_to_world, scene.reference_rest_pos
     base_qpos = data.qpos.copy()
     states = np.empty((len(starts), mujoco.mj_stateSize(model, STATE_SPEC)))
