@@ -9,13 +9,15 @@ import numpy as np
 import pytest
 from conftest import one_error_line
 
+from dexmpc.calibration.fit import candidate_scene
 from dexmpc.calibration.log import load_log
-from dexmpc.calibration.replay import initial_states, log_windows
+from dexmpc.calibration.replay import errors_mm, initial_states, log_windows, predict
 from dexmpc.cli.main import main
 from dexmpc.models.p0_params import HandParams
 from dexmpc.models.scene import SceneOptions, build_scene
 
 LOG_SECONDS = 3.0
+RAISED_M = 0.010  # a calibrated palm this much higher than the drawing's
 
 
 def _run(*args: str) -> int:
@@ -101,12 +103,27 @@ def test_a_knuckle_offset_moves_the_finger_bases():
     assert np.allclose(moved, [0.01, 0.0, 0.0])
 
 
-def test_a_log_measures_the_ball_from_the_drawings_palm_point_on_a_raised_palm(tmp_path):
-    """Planning on (and playing) a palm 10 mm higher, the ball at rest is logged 10 mm up."""
-    params, path = tmp_path / "raised.toml", tmp_path / "raised.npz"
-    params.write_text("[hand]\npalm_z_offset = 0.010\n")
-    assert _run("--duration", "0.1", "--hand-params", str(params), "--log", str(path)) == 0
-    assert load_log(path).ball_pos[0][2] == pytest.approx(0.010, abs=1e-3)  # placed within +-3 mm in x, y
+@pytest.fixture(scope="module")
+def raised_log(tmp_path_factory):
+    """1.5 s of rolling planned on, and played by, our model with its palm RAISED_M higher."""
+    folder = tmp_path_factory.mktemp("raised")
+    params, path = folder / "raised.toml", folder / "raised.npz"
+    params.write_text(f"[hand]\npalm_z_offset = {RAISED_M}\n")
+    assert _run("--duration", "1.5", "--hand-params", str(params), "--log", str(path)) == 0
+    return load_log(path)
+
+
+def test_a_log_measures_the_ball_from_the_drawings_palm_point_on_a_raised_palm(raised_log):
+    """The ball at rest on the raised palm is logged RAISED_M up."""
+    assert raised_log.ball_pos[0][2] == pytest.approx(RAISED_M, abs=1e-3)  # placed within +-3 mm in x, y
+
+
+def test_a_log_of_a_raised_palm_replays_on_that_model(raised_log):
+    """Replayed on the model that made it, the log is predicted within a few mm (measured from the
+    target instead of the fixed reference it would be off by the palm's 10 mm)."""
+    windows = log_windows(raised_log, 0.25)
+    scene = candidate_scene(raised_log, {"palm_z_offset": RAISED_M}, {})
+    assert errors_mm(predict(scene, windows), windows).mean() < 3.0
 
 
 def test_a_logged_position_is_one_point_whatever_the_candidates_palm(perturbed_log):

@@ -114,7 +114,8 @@ def test_a_thumb_height_offset_moves_the_thumbs_base(scene):
 
 
 def test_geometric_variations_match_our_models_own_parameters(scene):
-    """Varying the compiled model is the same as building it with the HandParams calibration fits."""
+    """Varying the compiled model gives the same hand as building it with the HandParams calibration
+    fits (the ball's target aside: a variant keeps the planner's, a calibrated model moves it)."""
     from dataclasses import replace
 
     from dexmpc.models.p0_params import HandParams

@@ -158,7 +158,7 @@ def run(args: argparse.Namespace, episode_fn=None) -> int:
             "feedback": plant["feedback"],
             "joint_feedback": plant["joint_feedback"],
             **({"ball_offset": plant["ball_offset"]} if plant["ball_offset"] is not None else {}),
-            **({"hand_params": plant["hand_params"]} if plant["hand_params"] is not None else {}),
+            **({"hand_params": plant["hand_params"]} if "hand_params" in plant else {}),
         },
         "workers": workers,
         **({"planner": planner} if planner else {}),

@@ -141,6 +141,7 @@ def plant_options(args: argparse.Namespace) -> dict[str, Any]:
         "feedback": args.feedback,
         "joint_feedback": JOINT_FEEDBACK[args.joint_feedback],
         "ball_offset": args.ball_offset,
-        # absolute: an evaluation's workers, and a resumed evaluation elsewhere, name the same file
-        "hand_params": None if args.hand_params is None else str(Path(args.hand_params).expanduser().resolve()),
+        # only when given (an evaluation saved before the flag existed still resumes); absolute,
+        # so its workers, and a resumed evaluation elsewhere, name the same file
+        **({"hand_params": str(Path(args.hand_params).expanduser().resolve())} if args.hand_params else {}),
     }
