@@ -231,8 +231,6 @@ def resting_center(p: HandParams, ball_radius: float) -> np.ndarray:
     """Where a ball of `ball_radius` lowered onto the palm over palm_center_x rests: its centre less
     the radius in z, hand frame. The drawing's flat palm gives (palm_center_x, 0, 0); a tilted palm
     surface through (palm_center_x, 0, palm_z_offset) holds the centre r / cos(tilt) above it."""
-    if not (p.palm_tilt_deg or p.palm_z_offset):
-        return np.array([p.palm_center_x, 0.0, 0.0])
     lift = ball_radius / math.cos(math.radians(p.palm_tilt_deg)) - ball_radius
     return np.array([p.palm_center_x, 0.0, p.palm_z_offset + lift])
 

@@ -316,11 +316,10 @@ def _add_floor(spec: mujoco.MjSpec, pos: list[float]) -> None:
 def _add_ball_target(hand: HandSpec, options: SceneOptions) -> tuple[np.ndarray, np.ndarray]:
     """The ball's optimal point on the palm, a site in the hand frame; returns its hand-frame position
     and its offset from the reference point (HandSpec.reference)."""
-    lift = np.array([0.0, 0.0, options.ball_radius + 0.001])
-    target_local = hand.palm_center + lift
+    target_local = hand.palm_center + np.array([0.0, 0.0, options.ball_radius + 0.001])
     hand.add_hand_site("ball_target", target_local, size=[0.003, 0, 0], rgba=[0, 1, 0, 0.5])
     reference = hand.palm_center if hand.reference is None else hand.reference
-    return target_local, target_local - (reference + lift)
+    return target_local, hand.palm_center - reference
 
 
 def _add_ball(spec: mujoco.MjSpec, options: SceneOptions, pos: np.ndarray) -> mujoco.MjsBody:
