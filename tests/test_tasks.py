@@ -14,6 +14,7 @@ from dexmpc.cli.main import main
 from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.runtime.episode import run_task
 from dexmpc.runtime.spec import RunSpec
+from dexmpc.tasks import catching
 from dexmpc.tasks.base import TaskError
 from dexmpc.tasks.catching import GRAVITY, CatchingTask, ThrowDistribution, sample_throw, wilson_interval
 from dexmpc.tasks.flip_metrics import LAND_HEIGHT, LEAVE_HEIGHT, count_flips, flip_metrics
@@ -304,6 +305,12 @@ def test_catching_runs_until_its_throws_are_done(monkeypatch):
     assert result["config"]["duration_s"] == pytest.approx(0.2)
     assert result["config"]["task_options"]["throws"] == 2
     assert len(log.times) == 6 and result["timing"]["planner_iterations"] == 6
+
+
+def test_a_catching_runs_json_says_how_each_throw_ended(monkeypatch):
+    monkeypatch.setattr(catching, "MAX_FLIGHT", 0.05)  # the ball is still in the air: a miss
+    result, _ = run_task(RunSpec("catching", axis=None, duration=None, seed=0, nthread=1, task_options={"throws": 1}))
+    assert [(e["success"], e["outcome"], e["touched"]) for e in result["events"]] == [(False, "missed", False)]
 
 
 def test_a_task_that_stops_early_reports_the_time_it_ran(monkeypatch):

@@ -299,8 +299,9 @@ def run_task(spec: RunSpec, *, on_progress: ProgressCallback | None = None) -> t
     "seed", "duration_s", "mode", "plant"}, "timing": {"wall_time_s", "realtime_factor", "median_plan_ms",
     "planner_iterations", "render_s"}, "video", "interrupted", "simulated_s", "environment": {"dexmpc",
     "mujoco", "numpy", "python"} (environment_info)}, JSON-serialisable; plus "video_error" (one line)
-    when the video could not be written, and "steps" (per control step: observation_age_ms,
-    plan_age_ms, latency_ms, iterations) unless the run is lock-step on the plant's own exact state.
+    when the video could not be written, "steps" (per control step: observation_age_ms,
+    plan_age_ms, latency_ms, iterations) unless the run is lock-step on the plant's own exact state,
+    and "events" (the task's scored events, e.g. catching's throws: Task.events) when it has any.
 
     Raises TaskError, ConfigError or ModelLoadError (one-line messages) for bad inputs,
     PlantDiverged when the plant's simulation keeps going unstable and EpisodeInterrupted on
@@ -341,7 +342,8 @@ def run_task(spec: RunSpec, *, on_progress: ProgressCallback | None = None) -> t
         metrics = loop.episode_metrics(elapsed) if loop.log.times else {}
         # a real-time run's count died with the loop
         timing = _timing(elapsed, wall, [], None if spec.realtime else loop.lockstep_iterations)
-        result = _result(spec.task, metrics, run.config, timing, media, elapsed, interrupted=True)
+        result = _result(spec.task, metrics, run.config, timing, media, elapsed, interrupted=True,
+                         events=run.task.events())
         loop.log.frames = media.frames
         raise EpisodeInterrupted(to_jsonable(result), loop.log)
     simulated = float(duration)
@@ -349,7 +351,8 @@ def run_task(spec: RunSpec, *, on_progress: ProgressCallback | None = None) -> t
         simulated = loop.plant.time
     timing = _timing(simulated, episode.wall_time_s, episode.plan_times_s, episode.planner_iterations)
     timing["render_s"] = media.render_s
-    result = _result(spec.task, episode.metrics, run.config, timing, media, simulated, interrupted=False)
+    result = _result(spec.task, episode.metrics, run.config, timing, media, simulated, interrupted=False,
+                     events=run.task.events())
     if loop.reports_step_ages(spec.realtime):
         result["steps"] = step_series(episode.steps)
     episode.log.frames = media.frames
@@ -414,6 +417,7 @@ def _result(
     simulated: float,
     *,
     interrupted: bool,
+    events: list[dict] | None = None,
 ) -> dict:
     result = {
         "task": task,
@@ -427,4 +431,6 @@ def _result(
     }
     if media.error:  # the run itself is fine: its result is kept, the caller reports this
         result["video_error"] = media.error
+    if events:
+        result["events"] = events
     return result

@@ -252,6 +252,11 @@ class Task(ABC):
     def metrics(self, log: EpisodeLog, duration: float) -> dict[str, float]:
         """The task's metrics from a finished episode."""
 
+    def events(self) -> list[dict]:
+        """The episode's scored events so far, one JSON-serialisable dict each (catching: one per
+        throw, with its outcome and why), for the run JSON's "events". Default: none."""
+        return []
+
     def describe(self) -> dict:
         """Task options for the JSON config block (a task adds its own to these)."""
         return {"in_hand_point_m": self.targets.in_hand_point.tolist()}

@@ -173,11 +173,12 @@ class CatchingTask(Task):
         dropped = self.is_dropped(sensordata, scene)
         if self._contact_at is None:
             if now - self._launched_at > MAX_FLIGHT or dropped:
-                outcome = False
+                outcome, reason = False, "missed"
         elif dropped:
-            outcome = False
+            outcome, reason = False, "dropped"
         elif now - self._contact_at >= HOLD_TIME:
             outcome = self._held(scene, sensordata)
+            reason = "held" if outcome else "not at rest in the hand"
         if outcome is None:
             return "continue"
         assert self._current is not None
@@ -186,6 +187,10 @@ class CatchingTask(Task):
         self.throw_log.append(
             {
                 "success": outcome,
+                "outcome": reason,
+                "launched_at_s": self._launched_at,
+                "decided_after_s": now - self._launched_at,
+                "contact_after_s": None if self._contact_at is None else self._contact_at - self._launched_at,
                 "launch_speed_m_s": float(np.linalg.norm(self._current.velocity)),
                 "flight_time_s": self._current.flight_time,
                 "touched": self._contact_at is not None,
@@ -208,6 +213,11 @@ class CatchingTask(Task):
             return super().scenario_action(name, scene, data, rng)
         self._launch(scene, data, rng)
         return "reset"
+
+    def events(self) -> list[dict]:
+        """One dict per decided throw: success, outcome ("held", "missed": never touched the hand,
+        "dropped", "not at rest in the hand"), times, launch speed, where the ball ended."""
+        return [dict(throw) for throw in self.throw_log]
 
     def metrics(self, log: EpisodeLog, duration: float) -> dict[str, float]:
         n = len(self.results)
