@@ -194,6 +194,7 @@ class CatchingTask(Task):
                 "launch_speed_m_s": float(np.linalg.norm(self._current.velocity)),
                 "flight_time_s": self._current.flight_time,
                 "touched": self._contact_at is not None,
+                "final_position_m": [float(x) for x in rel],  # hand frame, from the palm's optimal point
                 "final_distance_m": float(np.linalg.norm(rel)),
                 "final_height_m": float(rel[2]),
                 "final_speed_m_s": float(np.linalg.norm(scene.sensor(sensordata, "ball_linvel"))),
