@@ -183,6 +183,26 @@ def test_ball_below_the_palm_plane_is_a_drop_for_all(all_tasks):
         assert task.is_dropped(ball_at(task.scene, [0.0, 0.0, -(r - 0.005)])) is False, name
 
 
+def test_a_ball_cradled_low_toward_the_fingers_is_held(scene):
+    """Where the authors' palm, sloping toward the fingers, holds a still ball: 45 mm out, 25 mm
+    below the plane through the optimal point (the old rule, half a radius, failed it)."""
+    assert CatchingTask._held(scene, ball_at(scene, [0.045, 0.0, -0.025]))
+
+
+def test_a_ball_farther_than_the_in_hand_radius_is_not_held(scene):
+    assert not CatchingTask._held(scene, ball_at(scene, [0.065, 0.0, 0.0]))
+
+
+def test_a_moving_ball_is_not_held(scene):
+    sensors = ball_at(scene, [0.0, 0.0, 0.0])
+    data = mujoco.MjData(scene.model)
+    scene.reset(data)
+    data.qpos[scene.ball_qpos] = np.concatenate([scene.ball_rest_pos, [1.0, 0.0, 0.0, 0.0]])
+    data.qvel[scene.ball_qvel] = [0.2, 0.0, 0.0, 0.0, 0.0, 0.0]
+    mujoco.mj_forward(scene.model, data)
+    assert CatchingTask._held(scene, sensors) and not CatchingTask._held(scene, data.sensordata)
+
+
 @needs_arm
 def test_flipping_arm_scene_has_the_arm(arm_scene):
     task = FlippingArmTask(arm_scene)
@@ -482,3 +502,28 @@ def test_flipping_pulls_the_ball_wristward_of_the_palm_point(scene, arm_scene):
     data = np.zeros(scene.model.nsensordata)
     data[scene.sensors["ball_pos"]] = fresh.targets.in_hand_point
     assert fresh.objective.term_costs(data)["in_hand"] == 0.0
+
+
+POSE_0_6 = "[0.6, 0.0, 0.3, 0.4, 0.6, 0.4, 0.6, 0.4, 0.6, 0.4, 0.6]"
+
+
+def test_a_hold_pose_in_the_task_data_starts_the_hand_there_and_is_hold_balls_target(tmp_path, scene):
+    data = tmp_path / "thumb_open.toml"
+    data.write_text(f"[targets]\nhold_pose = {POSE_0_6}\n")
+
+    class ThumbOpen(RollingTask):
+        name = "rolling_thumb_open"
+        defaults_file = data
+
+    task = ThumbOpen(scene)
+    assert task.initial_ctrl()[0] == task.targets.hold_pose[0] == 0.6 != RollingTask(scene).initial_ctrl()[0]
+
+
+def test_a_hold_pose_of_the_wrong_length_is_one_line(tmp_path):
+    data = tmp_path / "short.toml"
+    data.write_text("[targets]\nhold_pose = [0.6, 0.0]\n")
+    with pytest.raises(TaskError, match=r"hold_pose must be 11 finite angles"):
+
+        class Short(RollingTask):
+            name = "rolling_short"
+            defaults_file = data

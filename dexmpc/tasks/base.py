@@ -100,6 +100,7 @@ class Task(ABC):
     # the task's fixed targets, copied into each instance's Targets (an episode may retarget its own);
     # set from the [targets] table of defaults_file
     flat_pose: ClassVar[np.ndarray] = FLAT_POSE  # Flat Hand's pose
+    hold_pose: ClassVar[np.ndarray] = HOLD_POSE  # the hand's starting pose and Hold Ball's target
     in_hand_point: ClassVar[np.ndarray] = np.zeros(3)  # In Hand's point, from the palm's optimal point
 
     # the cost terms this task uses: the weights search spaces and proposers may set
@@ -122,6 +123,8 @@ class Task(ABC):
         targets = data.get("targets", {})
         if "flat_pose" in targets:
             cls.flat_pose = np.asarray(targets["flat_pose"], dtype=float)
+        if "hold_pose" in targets:
+            cls.hold_pose = _pose(targets["hold_pose"], f"{cls.name} defaults [targets] hold_pose")
         if "in_hand_point" in targets:
             cls.in_hand_point = np.asarray(targets["in_hand_point"], dtype=float)
 
@@ -131,7 +134,9 @@ class Task(ABC):
         self.scene = scene
         self.cost = cost or self.default_cost
         point = self.in_hand_point if in_hand_point is None else _point(in_hand_point, "in_hand_point")
-        self.targets = Targets(hold_pose=HOLD_POSE.copy(), flat_pose=self.flat_pose.copy(), in_hand_point=point.copy())
+        self.targets = Targets(
+            hold_pose=self.hold_pose.copy(), flat_pose=self.flat_pose.copy(), in_hand_point=point.copy()
+        )
         self.objective = Objective(scene, self.cost, self.targets)
 
     def set_cost(self, cost: CostConfig) -> None:
@@ -209,8 +214,8 @@ class Task(ABC):
         return {}
 
     def initial_ctrl(self) -> np.ndarray:
-        """Hand in the hold pose; an arm (if any) at its home pose."""
-        ctrl = np.concatenate([HOLD_POSE, self.scene.arm_home])
+        """Hand in the task's hold pose; an arm (if any) at its home pose."""
+        ctrl = np.concatenate([self.hold_pose, self.scene.arm_home])
         return np.clip(ctrl, self.scene.ctrl_low, self.scene.ctrl_high)
 
     def update_targets(self, sensordata: np.ndarray, time: float) -> None:  # noqa: B027 (optional hook)
@@ -340,6 +345,17 @@ def _option_defaults(cls: type[Task], option: str, value: str) -> tuple[CostConf
     cost = _cost(_merged(data, {"weights": table.get("weights", {})}), what)
     planner = _planner(table.get("planner", {}), what, base=cls.planner_defaults)
     return cost, planner
+
+
+def _pose(value: Sequence[float], what: str) -> np.ndarray:
+    """One finite angle (rad) per hand actuator; TaskError in one line otherwise."""
+    try:
+        pose = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        pose = None
+    if pose is None or pose.shape != (len(ACTUATOR_NAMES),) or not np.all(np.isfinite(pose)):
+        raise TaskError(f"{what} must be {len(ACTUATOR_NAMES)} finite angles in rad, one per actuator (got {value!r})")
+    return pose
 
 
 def _point(value: Sequence[float], what: str) -> np.ndarray:

@@ -3,7 +3,8 @@
 Throws come from a documented, seeded distribution (see `ThrowDistribution`): each is a ballistic
 flight that lands on the palm's optimal point (plus a small offset), launched from above and in
 front of the hand. A throw succeeds when, `HOLD_TIME` after the ball first touches the hand, the
-ball is still in the hand and nearly at rest relative to the palm. The paper did this only on
+ball is still in the hand (not dropped, within `IN_HAND_RADIUS` of the palm's optimal point) and
+nearly at rest relative to the palm. The paper did this only on
 hardware (24 of 36 throws, 67 %).
 """
 
@@ -20,7 +21,6 @@ from dexmpc.cost.weights import CostConfig
 from dexmpc.models.scene import Scene
 from dexmpc.tasks.base import (
     DEFAULTS_DIR,
-    HOLD_POSE,
     EpisodeLog,
     EvalEpisode,
     Task,
@@ -154,13 +154,12 @@ class CatchingTask(Task):
 
     @staticmethod
     def _held(scene: Scene, sensordata: np.ndarray) -> bool:
+        """Within IN_HAND_RADIUS of the palm's optimal point and slower than AT_REST_SPEED. How low
+        it lies is the drop rule's (Task.is_dropped, decided first): a palm that slopes, as the
+        authors' does, cradles the ball lower than the plane through its optimal point."""
         rel = scene.sensor(sensordata, "ball_pos")
         speed = np.linalg.norm(scene.sensor(sensordata, "ball_linvel"))
-        return bool(
-            np.linalg.norm(rel) < IN_HAND_RADIUS
-            and rel[2] > -scene.options.ball_radius / 2
-            and speed < AT_REST_SPEED
-        )
+        return bool(np.linalg.norm(rel) < IN_HAND_RADIUS and speed < AT_REST_SPEED)
 
     def after_control_step(self, scene: Scene, data: mujoco.MjData, rng: np.random.Generator) -> str:
         """Score the throw in flight on the plant's true state (`scene` is the plant's) and, when it
@@ -239,7 +238,7 @@ class CatchingTask(Task):
             "throws": self.throws,
             "hold_time_s": HOLD_TIME,
             "distribution": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.distribution).items()},
-            "hold_pose": HOLD_POSE.tolist(),
+            "hold_pose": self.targets.hold_pose.tolist(),
         }
 
 
