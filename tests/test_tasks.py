@@ -365,6 +365,9 @@ def test_a_task_that_stops_early_reports_the_time_it_ran(monkeypatch):
         (["run", "flipping", "--in-hand-point", "-0.02,0"], "--in-hand-point"),
         (["run", "rolling", "--in-hand-point", "0,nan,0"], "--in-hand-point"),
         (["run", "catching", "--in-hand-point", "a,b,c"], "--in-hand-point"),
+        (["run", "rolling", "--hold-pose", "thumb_cmc"], "--hold-pose"),
+        (["run", "rolling", "--hold-pose", "thumb_cmc=inf"], "--hold-pose"),
+        (["run", "rolling", "--hold-pose", "thumb=0.6", "--duration", "0.05"], "unknown actuator 'thumb'"),
     ],
 )
 def test_run_task_flag_errors(argv, fragment, capsys):
@@ -400,6 +403,14 @@ def test_in_hand_point_flag_sets_the_tasks_target(task, value, expected, tmp_pat
     argv += ["--throws", "1"] if task == "catching" else []
     assert main(argv) == 0
     assert json.loads(out.read_text())["config"]["task_options"]["in_hand_point_m"] == pytest.approx(expected)
+
+
+def test_hold_pose_flag_changes_the_named_actuators_of_the_start_pose(tmp_path):
+    out = tmp_path / "out.json"
+    argv = ["run", "catching", "--throws", "1", "--duration", "0.05", "--nthread", "1", "--json", str(out)]
+    assert main([*argv, "--hold-pose", "thumb_cmc=0.6,pinky_mcp=0.2"]) == 0
+    pose = json.loads(out.read_text())["config"]["task_options"]["hold_pose"]
+    assert pose == pytest.approx([0.6, 0.0, 0.3, 0.4, 0.6, 0.4, 0.6, 0.4, 0.6, 0.2, 0.6])
 
 
 def test_in_hand_cost_is_zero_at_the_chosen_point_only(scene):

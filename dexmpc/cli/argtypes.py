@@ -106,6 +106,20 @@ def point3(text: str) -> tuple[float, float, float]:
     return (values[0], values[1], values[2])
 
 
+def named_angles(text: str) -> dict[str, float]:
+    """NAME=RAD,...: actuator angles by name (the names are checked by the task)."""
+    out: dict[str, float] = {}
+    for part in (p.strip() for p in text.split(",")):
+        name, sep, value = part.partition("=")
+        angle = _float(value.strip()) if sep else math.nan
+        if not name.strip() or not math.isfinite(angle):
+            raise argparse.ArgumentTypeError(
+                f"must be NAME=RAD pairs separated by commas, e.g. thumb_cmc=0.6 (got {text!r})"
+            )
+        out[name.strip()] = angle
+    return out
+
+
 def seed(text: str) -> int:
     """A random seed: an integer in [0, 2**32)."""
     try:

@@ -54,6 +54,7 @@ from dexmpc.cli.argtypes import (
     from_field,
     integer,
     lookahead,
+    named_angles,
     non_negative_seconds,
     number,
     point3,
@@ -155,6 +156,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=point3,
         help="In Hand's target in metres, hand frame, from the palm's optimal point (default: the task's; "
         "flipping: -0.02,0,0)",
+    )
+    run.add_argument(
+        "--hold-pose",
+        metavar="NAME=RAD,...",
+        type=named_angles,
+        help="the hand's starting pose and Hold Ball's target, changed for the actuators named "
+        "(e.g. thumb_cmc=0.6; default: the task's, docs/extending.md)",
     )
     run.add_argument("--seed", type=seed, default=0, help="random seed (default: 0)")
     run.add_argument("--json", metavar="PATH", help="write the result (metrics, config, timing) as JSON")
@@ -409,12 +417,13 @@ RUN_TASK_FLAGS = {
     "throws": "--throws",
     "target_height": "--target-height",
     "in_hand_point": "--in-hand-point",
+    "hold_pose": "--hold-pose",
 }
 
 
 def _run_task_options(args: argparse.Namespace) -> dict:
-    """--throws, --target-height and --in-hand-point as task options; TaskError (one line) for a flag the task
-    does not take (--axis included, which run_task passes itself)."""
+    """--throws, --target-height, --in-hand-point and --hold-pose as task options; TaskError (one
+    line) for a flag the task does not take (--axis included, which run_task passes itself)."""
     accepted = accepted_task_options(args.task)  # TaskError for an unknown task
     for option, flag in RUN_TASK_FLAGS.items():
         if getattr(args, option) is not None and option not in accepted:

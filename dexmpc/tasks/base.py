@@ -129,14 +129,17 @@ class Task(ABC):
             cls.in_hand_point = np.asarray(targets["in_hand_point"], dtype=float)
 
     def __init__(
-        self, scene: Scene, cost: CostConfig | None = None, in_hand_point: Sequence[float] | None = None
+        self,
+        scene: Scene,
+        cost: CostConfig | None = None,
+        in_hand_point: Sequence[float] | None = None,
+        hold_pose: Mapping[str, float] | None = None,
     ) -> None:
         self.scene = scene
         self.cost = cost or self.default_cost
         point = self.in_hand_point if in_hand_point is None else _point(in_hand_point, "in_hand_point")
-        self.targets = Targets(
-            hold_pose=self.hold_pose.copy(), flat_pose=self.flat_pose.copy(), in_hand_point=point.copy()
-        )
+        pose = self.hold_pose if hold_pose is None else _pose_with(self.hold_pose, hold_pose)
+        self.targets = Targets(hold_pose=pose.copy(), flat_pose=self.flat_pose.copy(), in_hand_point=point.copy())
         self.objective = Objective(scene, self.cost, self.targets)
 
     def set_cost(self, cost: CostConfig) -> None:
@@ -215,7 +218,7 @@ class Task(ABC):
 
     def initial_ctrl(self) -> np.ndarray:
         """Hand in the task's hold pose; an arm (if any) at its home pose."""
-        ctrl = np.concatenate([self.hold_pose, self.scene.arm_home])
+        ctrl = np.concatenate([self.targets.hold_pose, self.scene.arm_home])
         return np.clip(ctrl, self.scene.ctrl_low, self.scene.ctrl_high)
 
     def update_targets(self, sensordata: np.ndarray, time: float) -> None:  # noqa: B027 (optional hook)
@@ -264,7 +267,7 @@ class Task(ABC):
 
     def describe(self) -> dict:
         """Task options for the JSON config block (a task adds its own to these)."""
-        return {"in_hand_point_m": self.targets.in_hand_point.tolist()}
+        return {"in_hand_point_m": self.targets.in_hand_point.tolist(), "hold_pose": self.targets.hold_pose.tolist()}
 
 
 def metric_value(metrics: Mapping[str, object], key: str, *, missing_zero: bool = False) -> float:
@@ -356,6 +359,23 @@ def _pose(value: Sequence[float], what: str) -> np.ndarray:
     if pose is None or pose.shape != (len(ACTUATOR_NAMES),) or not np.all(np.isfinite(pose)):
         raise TaskError(f"{what} must be {len(ACTUATOR_NAMES)} finite angles in rad, one per actuator (got {value!r})")
     return pose
+
+
+def _pose_with(pose: np.ndarray, changes: Mapping[str, float]) -> np.ndarray:
+    """`pose` with the named actuators' angles changed (hold_pose={"thumb_cmc": 0.6}); TaskError in
+    one line for an unknown actuator or an angle that is not a finite number."""
+    out = pose.copy()
+    for name, angle in dict(changes).items():
+        if name not in ACTUATOR_NAMES:
+            raise TaskError(f"hold_pose: unknown actuator {name!r}; choose from {', '.join(ACTUATOR_NAMES)}")
+        try:
+            value = float(angle)
+        except (TypeError, ValueError):
+            value = math.nan
+        if not math.isfinite(value):
+            raise TaskError(f"hold_pose: {name} must be a finite angle in rad (got {angle!r})")
+        out[ACTUATOR_NAMES.index(name)] = value
+    return out
 
 
 def _point(value: Sequence[float], what: str) -> np.ndarray:

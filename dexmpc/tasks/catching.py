@@ -95,8 +95,9 @@ class CatchingTask(Task):
         cost: CostConfig | None = None,
         throws: int = 100,
         in_hand_point: Sequence[float] | None = None,
+        hold_pose: Mapping[str, float] | None = None,
     ) -> None:
-        super().__init__(scene, cost, in_hand_point)
+        super().__init__(scene, cost, in_hand_point, hold_pose)
         if not isinstance(throws, int) or throws < 1:
             raise TaskError(f"throws must be a positive integer (got {throws!r})")
         self.throws = throws
@@ -238,7 +239,6 @@ class CatchingTask(Task):
             "throws": self.throws,
             "hold_time_s": HOLD_TIME,
             "distribution": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.distribution).items()},
-            "hold_pose": self.targets.hold_pose.tolist(),
         }
 
 

@@ -46,8 +46,9 @@ class FlippingTask(Task):
         cost: CostConfig | None = None,
         target_height: float | None = None,
         in_hand_point: Sequence[float] | None = None,
+        hold_pose: Mapping[str, float] | None = None,
     ) -> None:
-        super().__init__(scene, cost, in_hand_point)
+        super().__init__(scene, cost, in_hand_point, hold_pose)
         default = self.target_default("target_height")
         self.target_height = float(default if target_height is None else target_height)
         self.targets.height = self.target_height

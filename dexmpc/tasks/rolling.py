@@ -62,9 +62,10 @@ class RollingTask(Task):
         cost: CostConfig | None = None,
         axis: str = "-y",
         in_hand_point: Sequence[float] | None = None,
+        hold_pose: Mapping[str, float] | None = None,
     ) -> None:
         default_cost, self.planner_defaults = self.defaults_for(axis=axis)
-        super().__init__(scene, cost or default_cost, in_hand_point)
+        super().__init__(scene, cost or default_cost, in_hand_point, hold_pose)
         self.axis_name = parse_axis(axis)
         self.axis = AXES[self.axis_name]
         self._lead = axis_angle_quat(self.axis, LEAD_ANGLE)
