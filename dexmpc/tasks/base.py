@@ -364,8 +364,10 @@ def _pose(value: Sequence[float], what: str) -> np.ndarray:
 def _pose_with(pose: np.ndarray, changes: Mapping[str, float]) -> np.ndarray:
     """`pose` with the named actuators' angles changed (hold_pose={"thumb_cmc": 0.6}); TaskError in
     one line for an unknown actuator or an angle that is not a finite number."""
+    if not isinstance(changes, Mapping):
+        raise TaskError(f"hold_pose must map actuator names to angles in rad (got {changes!r})")
     out = pose.copy()
-    for name, angle in dict(changes).items():
+    for name, angle in changes.items():
         if name not in ACTUATOR_NAMES:
             raise TaskError(f"hold_pose: unknown actuator {name!r}; choose from {', '.join(ACTUATOR_NAMES)}")
         try:
