@@ -121,12 +121,13 @@ class Task(ABC):
         cls.default_cost = _cost(data, f"{cls.name} defaults")
         cls.planner_defaults = _planner(data.get("planner", {}), f"{cls.name} defaults")
         targets = data.get("targets", {})
+        what = f"{cls.name} defaults [targets]"
         if "flat_pose" in targets:
-            cls.flat_pose = np.asarray(targets["flat_pose"], dtype=float)
+            cls.flat_pose = _pose(targets["flat_pose"], f"{what} flat_pose")
         if "hold_pose" in targets:
-            cls.hold_pose = _pose(targets["hold_pose"], f"{cls.name} defaults [targets] hold_pose")
+            cls.hold_pose = _pose(targets["hold_pose"], f"{what} hold_pose")
         if "in_hand_point" in targets:
-            cls.in_hand_point = np.asarray(targets["in_hand_point"], dtype=float)
+            cls.in_hand_point = _point(targets["in_hand_point"], f"{what} in_hand_point")
 
     def __init__(
         self,
