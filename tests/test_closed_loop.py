@@ -140,6 +140,26 @@ def test_a_drop_is_detected_and_the_ball_reinitialised(scene):
         loop.close()
 
 
+def test_a_drop_is_logged_with_why_and_over_which_edge(scene):
+    task = RollingTask(scene)
+    loop = ClosedLoop(task, task.planner_defaults, seed=0, nthread=1)
+    try:
+        loop.reset()
+        plant = loop.plant.data
+        # the ball 7 cm toward the pinky side and a radius and a half below the palm point, falling
+        below = scene.ball_rest_pos + scene.hand_to_world @ np.array([0.0, 0.07, -0.05])
+        plant.qpos[scene.ball_qpos.start : scene.ball_qpos.start + 3] = below
+        plant.qvel[scene.ball_qvel] = [0.0, 0.0, -1.0, 0.0, 0.0, 0.0]
+        mujoco.mj_forward(scene.model, plant)
+        loop._observe()
+        (drop,) = loop.log.drops
+        assert (drop["reason"], drop["edge"]) == ("below the palm", "pinky side")
+        assert drop["time_s"] == loop.log.drop_times[0]
+        assert drop["ball_pos_m"] == pytest.approx([0.0, 0.07, -0.05], abs=1e-6)
+    finally:
+        loop.close()
+
+
 def test_far_off_the_palm_counts_as_dropped(scene):
     task = RollingTask(scene)
     data = mujoco.MjData(scene.model)

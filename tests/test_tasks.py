@@ -183,6 +183,28 @@ def test_ball_below_the_palm_plane_is_a_drop_for_all(all_tasks):
         assert task.is_dropped(ball_at(task.scene, [0.0, 0.0, -(r - 0.005)])) is False, name
 
 
+def test_a_drop_event_names_the_edge_the_ball_left_over(scene):
+    task = RollingTask(scene)
+    low = -(scene.options.ball_radius + 0.01)
+    edges = {
+        (0.08, 0.02): "fingertips",
+        (-0.08, 0.02): "wrist",
+        (0.02, 0.08): "pinky side",
+        (0.02, -0.08): "thumb side",
+    }
+    for (x, y), edge in edges.items():
+        event = task.drop_event(ball_at(scene, [x, y, low]), 1.5)
+        assert (event["edge"], event["reason"], event["time_s"]) == (edge, "below the palm", 1.5), (x, y)
+
+
+def test_no_drop_event_while_the_ball_is_in_the_hand(scene):
+    assert RollingTask(scene).drop_event(ball_at(scene, [0.0, 0.0, 0.0]), 1.0) is None
+
+
+def test_a_ball_too_far_above_the_palm_is_dropped_as_far(scene):
+    assert RollingTask(scene).drop_reason(ball_at(scene, [0.0, 0.0, 0.15])) == "far from the palm"
+
+
 def test_a_ball_cradled_low_toward_the_fingers_is_held(scene):
     """Where the authors' palm, sloping toward the fingers, holds a still ball: 45 mm out, 25 mm
     below the plane through the optimal point (the old rule, half a radius, failed it)."""

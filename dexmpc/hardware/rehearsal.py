@@ -122,8 +122,9 @@ class _World:
                 self.pose = plant.data.qpos[self.scene.ball_qpos].copy()
             if plant.time >= next_log - 1e-9:
                 obs = plant.observe()
-                if task.handles_drops and task.is_dropped(obs.sensordata):
-                    self.log.drop_times.append(obs.time)
+                drop = task.drop_event(obs.sensordata, obs.time) if task.handles_drops else None
+                if drop is not None:
+                    self.log.add_drop(drop)
                     plant.replace_ball()
                     obs = plant.observe()
                 self.log.times.append(obs.time)

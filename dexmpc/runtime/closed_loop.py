@@ -160,8 +160,11 @@ class ClosedLoop:
         """This control step's observation; a dropped ball (on the plant's true sensors) is put
         back first, where the task handles drops, and the estimate starts over."""
         obs = self.plant.observe()
-        if self.task.handles_drops and obs.sensordata is not None and self.task.is_dropped(obs.sensordata):
-            self.log.drop_times.append(obs.time)
+        drop = None
+        if self.task.handles_drops and obs.sensordata is not None:
+            drop = self.task.drop_event(obs.sensordata, obs.time)
+        if drop is not None:
+            self.log.add_drop(drop)
             self.replace_ball()
             obs = self.plant.observe()
         return obs

@@ -301,7 +301,9 @@ def run_task(spec: RunSpec, *, on_progress: ProgressCallback | None = None) -> t
     "mujoco", "numpy", "python"} (environment_info)}, JSON-serialisable; plus "video_error" (one line)
     when the video could not be written, "steps" (per control step: observation_age_ms,
     plan_age_ms, latency_ms, iterations) unless the run is lock-step on the plant's own exact state,
-    and "events" (the task's scored events, e.g. catching's throws: Task.events) when it has any.
+    "events" (the task's scored events, e.g. catching's throws: Task.events) when it has any, and
+    "drops" (one Task.drop_event per drop: time, why, over which edge, where, how fast) when there
+    were any.
 
     Raises TaskError, ConfigError or ModelLoadError (one-line messages) for bad inputs,
     PlantDiverged when the plant's simulation keeps going unstable and EpisodeInterrupted on
@@ -343,7 +345,7 @@ def run_task(spec: RunSpec, *, on_progress: ProgressCallback | None = None) -> t
         # a real-time run's count died with the loop
         timing = _timing(elapsed, wall, [], None if spec.realtime else loop.lockstep_iterations)
         result = _result(spec.task, metrics, run.config, timing, media, elapsed, interrupted=True,
-                         events=run.task.events())
+                         events=run.task.events(), drops=loop.log.drops)
         loop.log.frames = media.frames
         raise EpisodeInterrupted(to_jsonable(result), loop.log)
     simulated = float(duration)
@@ -352,7 +354,7 @@ def run_task(spec: RunSpec, *, on_progress: ProgressCallback | None = None) -> t
     timing = _timing(simulated, episode.wall_time_s, episode.plan_times_s, episode.planner_iterations)
     timing["render_s"] = media.render_s
     result = _result(spec.task, episode.metrics, run.config, timing, media, simulated, interrupted=False,
-                     events=run.task.events())
+                     events=run.task.events(), drops=episode.log.drops)
     if loop.reports_step_ages(spec.realtime):
         result["steps"] = step_series(episode.steps)
     episode.log.frames = media.frames
@@ -418,6 +420,7 @@ def _result(
     *,
     interrupted: bool,
     events: list[dict] | None = None,
+    drops: list[dict] | None = None,
 ) -> dict:
     result = {
         "task": task,
@@ -433,4 +436,6 @@ def _result(
         result["video_error"] = media.error
     if events:
         result["events"] = events
+    if drops:
+        result["drops"] = drops
     return result

@@ -40,7 +40,13 @@ class EpisodeLog:
     sensordata: list[np.ndarray] = field(default_factory=list)
     term_costs: list[dict[str, float]] = field(default_factory=list)
     drop_times: list[float] = field(default_factory=list)
+    drops: list[dict] = field(default_factory=list)  # one Task.drop_event per drop, as drop_times
     frames: list[np.ndarray] = field(default_factory=list)  # rendered frames, when asked for
+
+    def add_drop(self, event: dict) -> None:
+        """A drop (a Task.drop_event) counted at its time."""
+        self.drop_times.append(float(event["time_s"]))
+        self.drops.append(event)
 
     def array(self) -> np.ndarray:
         return np.asarray(self.sensordata)
@@ -245,17 +251,45 @@ class Task(ABC):
         """World z below which the ball counts as on the floor (of `scene`, default the planner's)."""
         return float(getattr(scene or self.scene, "floor_z", -FLOOR_DEPTH)) + ball_radius + 0.005
 
-    def is_dropped(self, sensordata: np.ndarray, scene: Scene | None = None) -> bool:
-        """The ball has left the hand: more than a radius below the palm plane at its resting
-        point (it fell past an edge), on the floor, or (when the task sets `drop_distance`)
-        farther than that from the palm's optimal point. `scene`: whose layout `sensordata` has
-        (default: the planner's)."""
+    def drop_reason(self, sensordata: np.ndarray, scene: Scene | None = None) -> str | None:
+        """Why the ball has left the hand, None while it has not: "below the palm" (more than a
+        radius below the palm plane at its resting point: it fell past an edge), "on the floor",
+        or (when the task sets `drop_distance`) "far from the palm" (farther than that from the
+        palm's optimal point). `scene`: whose layout `sensordata` has (default: the planner's)."""
         scene = scene or self.scene
         r = scene.options.ball_radius
         rel = scene.sensor(sensordata, "ball_pos")
-        world_z = scene.sensor(sensordata, "ball_world_pos")[2]
-        far = self.drop_distance is not None and np.linalg.norm(rel) > self.drop_distance
-        return bool(rel[2] < -r or far or world_z < self.floor_height(r, scene))
+        if scene.sensor(sensordata, "ball_world_pos")[2] < self.floor_height(r, scene):
+            return "on the floor"
+        if rel[2] < -r:
+            return "below the palm"
+        if self.drop_distance is not None and np.linalg.norm(rel) > self.drop_distance:
+            return "far from the palm"
+        return None
+
+    def is_dropped(self, sensordata: np.ndarray, scene: Scene | None = None) -> bool:
+        """The ball has left the hand (`drop_reason` says why)."""
+        return self.drop_reason(sensordata, scene) is not None
+
+    def drop_event(self, sensordata: np.ndarray, time: float, scene: Scene | None = None) -> dict | None:
+        """The drop at `time`, None when the ball is still in the hand: why (`drop_reason`), over
+        which edge of the palm it left (the larger of its hand-frame x and y offsets from the
+        optimal point: "fingertips" +x, "wrist" -x, "pinky side" +y, "thumb side" -y), where it
+        was and how fast it moved (hand frame, m and m/s)."""
+        scene = scene or self.scene
+        reason = self.drop_reason(sensordata, scene)
+        if reason is None:
+            return None
+        rel = scene.sensor(sensordata, "ball_pos")
+        x, y = rel[0], rel[1]
+        edge = ("fingertips" if x >= 0 else "wrist") if abs(x) >= abs(y) else ("pinky side" if y >= 0 else "thumb side")
+        return {
+            "time_s": float(time),
+            "reason": reason,
+            "edge": edge,
+            "ball_pos_m": [float(v) for v in rel],
+            "ball_velocity_m_s": [float(v) for v in scene.sensor(sensordata, "ball_linvel")],
+        }
 
     @abstractmethod
     def metrics(self, log: EpisodeLog, duration: float) -> dict[str, float]:
