@@ -12,7 +12,7 @@ import pytest
 
 from dexmpc.cost import norms
 from dexmpc.cost.objective import Objective
-from dexmpc.cost.residuals import Targets, axis_angle_quat, quat_difference
+from dexmpc.cost.residuals import Targets, axis_angle_quat, landing_point, quat_difference
 from dexmpc.cost.weights import (
     TERM_NAMES,
     ConfigError,
@@ -217,6 +217,36 @@ def test_panda_actuator_is_zero_without_an_arm(scene):
     assert _terms(obj, data)["panda_actuator"] == 0.0
 
 
+def test_landing_point_of_a_ball_at_rest_is_where_it_lies(scene):
+    point = landing_point(np.array([0.01, -0.02, 0.0]), np.zeros(3), scene.gravity_hand)
+    assert point == pytest.approx([0.01, -0.02])
+
+
+def test_landing_point_matches_mujocos_free_flight(scene):
+    # a free ball under the tilted hand's gravity, stepped until it is back at z = 0
+    model = mujoco.MjModel.from_xml_string(
+        '<mujoco><option timestep="0.0001"/><worldbody><body><freejoint/>'
+        '<geom size="0.03" contype="0" conaffinity="0"/></body></worldbody></mujoco>'
+    )
+    model.opt.gravity[:] = scene.gravity_hand
+    data = mujoco.MjData(model)
+    start, velocity = np.array([0.0, 0.01, 0.02]), np.array([0.4, -0.1, 1.5])
+    data.qpos[:3], data.qvel[:3] = start, velocity
+    while data.qvel[2] > 0 or data.qpos[2] > 0:
+        mujoco.mj_step(model, data)
+    predicted = landing_point(start, velocity, scene.gravity_hand)
+    assert predicted == pytest.approx(data.qpos[:2], abs=1e-3)  # within one step's travel
+
+
+def test_landing_costs_where_a_flight_comes_down_from_the_in_hand_point(scene):
+    point = np.array([-0.02, 0.0, 0.0])
+    obj = _objective(scene, Targets(hold_pose=HOLD_POSE.copy(), in_hand_point=point), landing=3.0)
+    pos, vel = np.array([0.0, 0.0, 0.05]), np.array([0.5, 0.2, 1.0])
+    offset = landing_point(pos, vel, scene.gravity_hand) - point[:2]
+    terms = _terms(obj, _sensors(scene, ball_pos=pos, ball_linvel=vel))
+    assert _only(terms, "landing") == pytest.approx(3.0 * float(offset @ offset))
+
+
 def test_sensor_slices_cover_the_named_blocks(scene):
     # ball_pos 3 + ball_quat 4 + linvel 3 + angvel 3 + world pos 3 + 11 q + 11 qd = 38
     assert scene.model.nsensordata == 38
@@ -247,6 +277,7 @@ def test_paper_weights_sum_of_terms(scene):
         "hold_ball": 0.1,  # 10 * 0.1^2
         "faive_actuator": 0.275,  # 0.1 * 11 * 0.25
         "panda_actuator": 0.0,
+        "landing": 0.0,  # not a paper term
     }
     assert terms == pytest.approx(expected)
     assert float(obj(data[None, None])[0]) == pytest.approx(sum(expected.values()))

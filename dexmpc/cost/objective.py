@@ -24,6 +24,7 @@ DEFAULT_NORMS: dict[str, NormChoice] = {
     "hold_ball": NormChoice(name="quadratic"),
     "faive_actuator": NormChoice(name="quadratic"),
     "panda_actuator": NormChoice(name="quadratic"),
+    "landing": NormChoice(name="quadratic"),
 }
 
 

@@ -1,4 +1,4 @@
-"""Residuals r_i(x) of the eight terms, vectorised over any leading (K, T) axes.
+"""Residuals r_i(x) of the eight terms (and Landing, ours), vectorised over any leading (K, T) axes.
 
 Everything is read from sensors expressed in the hand frame (dexmpc.models.scene), so a residual
 is a slice plus, for some terms, a target the task sets each control step.
@@ -61,14 +61,25 @@ def axis_angle_quat(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis])
 
 
+def landing_point(ball_pos: np.ndarray, ball_vel: np.ndarray, gravity: np.ndarray) -> np.ndarray:
+    """Where a ball in free flight comes back down to its resting height (hand z = 0): (..., 2), the
+    hand-frame x, y at the later root of z + v_z t + g_z t^2 / 2 = 0. A ball at rest lands where it
+    is; one below the plane, or that cannot reach it, lands where it would be at the apex (t >= 0)."""
+    gz = gravity[2]
+    z, vz = ball_pos[..., 2], ball_vel[..., 2]
+    t = np.maximum((vz + np.sqrt(np.maximum(vz * vz - 2.0 * gz * z, 0.0))) / -gz, 0.0)[..., None]
+    return ball_pos[..., :2] + ball_vel[..., :2] * t + 0.5 * gravity[:2] * t * t
+
+
 def residuals(scene: Scene, sensordata: np.ndarray, targets: Targets) -> dict[str, np.ndarray]:
     """All residuals, each (..., d), from (..., nsensordata)."""
     ball_pos = scene.sensor(sensordata, "ball_pos")
     hand_q = scene.sensor(sensordata, "hand_qpos")
+    ball_vel = scene.sensor(sensordata, "ball_linvel")
     out = {
         "in_hand": ball_pos - targets.in_hand_point,
         "orientation": quat_difference(scene.sensor(sensordata, "ball_quat"), targets.ball_quat),
-        "linear_velocity": scene.sensor(sensordata, "ball_linvel"),
+        "linear_velocity": ball_vel,
         "height": ball_pos[..., 2:3] - targets.height,
         "flat_hand": hand_q - targets.flat_pose,
         "hold_ball": hand_q - targets.hold_pose,
@@ -78,4 +89,6 @@ def residuals(scene: Scene, sensordata: np.ndarray, targets: Targets) -> dict[st
         out["panda_actuator"] = scene.sensor(sensordata, "arm_qvel")
     else:
         out["panda_actuator"] = np.zeros((*sensordata.shape[:-1], 0))
+    # a flip thrown too far lands off the palm after the horizon ends: cost it where it is thrown
+    out["landing"] = landing_point(ball_pos, ball_vel, scene.gravity_hand) - targets.in_hand_point[:2]
     return out

@@ -54,11 +54,12 @@ TERM_NAMES: tuple[str, ...] = (
     "hold_ball",
     "faive_actuator",
     "panda_actuator",
+    "landing",
 )
 
 
 class Weights(BaseModel):
-    """The eight weights of Table II. Vectors are per hand-frame axis (x, y, z)."""
+    """The eight weights of Table II and our Landing term. Vectors are per hand-frame axis (x, y, z)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -70,6 +71,7 @@ class Weights(BaseModel):
     hold_ball: NonNegative = 0.0
     faive_actuator: NonNegative = 0.0
     panda_actuator: NonNegative = 0.0
+    landing: NonNegative = 0.0  # not in the paper: where a ball in flight would come down (cost/residuals.py)
 
 
 class NormChoice(BaseModel):

@@ -151,6 +151,11 @@ class Scene:
         """World position of the point logs measure the ball from (the hand at home)."""
         return self.ball_rest_pos - self.hand_to_world @ self.target_from_reference
 
+    @property
+    def gravity_hand(self) -> np.ndarray:
+        """Gravity in the hand frame (m/s^2) at the mount's pose (the arm's home pose on the arm)."""
+        return self.hand_to_world.T @ self.model.opt.gravity
+
     def sensor(self, sensordata: np.ndarray, name: str) -> np.ndarray:
         """A named sensor's values from (..., nsensordata) arrays."""
         return sensordata[..., self.sensors[name]]

@@ -129,6 +129,15 @@ TERM_SPECS: dict[str, TermSpec] = {
             "arm joint velocities (rad/s)",
             0.0,
         ),
+        TermSpec(
+            "landing",
+            1,
+            0.0,
+            50000.0,
+            "keeps a ball in flight coming down over the palm: penalises where it would land (flipping)",
+            "where the ball would come back down to the palm's height, minus its In Hand point (m, x and y)",
+            0.0,
+        ),
     )
 }
 assert tuple(TERM_SPECS) == TERM_NAMES
