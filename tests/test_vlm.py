@@ -572,6 +572,11 @@ def undeclared_arm_task(monkeypatch):
     return cls.name
 
 
+def test_landing_is_offered_to_the_flipping_tasks_only():
+    offered = {task: "landing" in task_terms(task) for task in ("rolling", "catching", "flipping", "flipping_arm")}
+    assert offered == {"rolling": False, "catching": False, "flipping": True, "flipping_arm": True}
+
+
 def test_an_arm_named_task_gets_the_arm_weight_only_by_declaring_it(undeclared_arm_task):
     assert "panda_actuator" not in task_terms(undeclared_arm_task)
 

@@ -109,8 +109,9 @@ class Task(ABC):
     hold_pose: ClassVar[np.ndarray] = HOLD_POSE  # the hand's starting pose and Hold Ball's target
     in_hand_point: ClassVar[np.ndarray] = np.zeros(3)  # In Hand's point, from the palm's optimal point
 
-    # the cost terms this task uses: the weights search spaces and proposers may set
-    tunable_terms: ClassVar[tuple[str, ...]] = tuple(t for t in TERM_NAMES if t != "panda_actuator")
+    # the cost terms this task uses: the weights search spaces and proposers may set (the arm's and
+    # Landing, whose ball never flies off its own accord, only where a task says so)
+    tunable_terms: ClassVar[tuple[str, ...]] = tuple(t for t in TERM_NAMES if t not in ("panda_actuator", "landing"))
     metric_names: ClassVar[tuple[str, ...]] = ()  # the keys `metrics` returns
     score_formula: ClassVar[str | None] = None  # `score` as text, for reports and prompts; None: unscored
     score_metrics: ClassVar[tuple[str, ...]] = ()  # the metrics `score` reads

@@ -37,6 +37,7 @@ class FlippingTask(Task):
     )
     score_metrics = ("flip_height_m", "flips_per_minute", "drops_per_minute")
     description = "Flip the ball while ensuring it does not fall down"
+    tunable_terms = tuple(t for t in TERM_NAMES if t != "panda_actuator")  # with Landing
     prompt_notes = "flipping.md"
     adapt_goal = AdaptGoal(rule="flip", target=SCORE_TARGET_HEIGHT)
 
