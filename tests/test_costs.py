@@ -235,7 +235,7 @@ def test_landing_point_matches_mujocos_free_flight(scene):
     while data.qvel[2] > 0 or data.qpos[2] > 0:
         mujoco.mj_step(model, data)
     predicted = landing_point(start, velocity, scene.gravity_hand)
-    assert predicted == pytest.approx(data.qpos[:2], abs=1e-3)  # within one step's travel
+    assert predicted == pytest.approx(data.qpos[:2], abs=1e-3)  # 1 mm: the steps overshoot z = 0 by under 0.1 ms
 
 
 def test_landing_costs_where_a_flight_comes_down_from_the_in_hand_point(scene):

@@ -44,7 +44,13 @@ class Objective:
         norms = {name: cost.norms.get(name, DEFAULT_NORMS[name]) for name in TERM_NAMES}
         w = cost.weights
         weights = {name: np.atleast_1d(np.asarray(getattr(w, name), dtype=float)) for name in TERM_NAMES}
-        self._terms: tuple[CostConfig, dict[str, NormChoice], dict[str, np.ndarray]] = (cost, norms, weights)
+        weighed = tuple(name for name in TERM_NAMES if np.any(weights[name]))  # the residuals to compute
+        self._terms: tuple[CostConfig, dict[str, NormChoice], dict[str, np.ndarray], tuple[str, ...]] = (
+            cost,
+            norms,
+            weights,
+            weighed,
+        )
 
     @property
     def cost(self) -> CostConfig:
@@ -65,14 +71,14 @@ class Objective:
         return self._term_costs(sensordata, self._terms)  # one read: a concurrent set_cost applies from the next call
 
     def _term_costs(self, sensordata: np.ndarray, terms: tuple) -> dict[str, np.ndarray]:
-        _cost, norms, weights = terms
-        res = residuals(self.scene, sensordata, self.targets)
+        _cost, norms, weights, weighed = terms
+        res = residuals(self.scene, sensordata, self.targets, weighed)
         shape = sensordata.shape[:-1]
         out: dict[str, np.ndarray] = {}
         for name in TERM_NAMES:
             weight = weights[name]
-            r = res[name]
-            if not np.any(weight) or r.shape[-1] == 0:
+            r = res.get(name)
+            if r is None or r.shape[-1] == 0:
                 out[name] = np.zeros(shape)
                 continue
             choice = norms[name]

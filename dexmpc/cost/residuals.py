@@ -6,6 +6,7 @@ is a slice plus, for some terms, a target the task sets each control step.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -71,24 +72,36 @@ def landing_point(ball_pos: np.ndarray, ball_vel: np.ndarray, gravity: np.ndarra
     return ball_pos[..., :2] + ball_vel[..., :2] * t + 0.5 * gravity[:2] * t * t
 
 
-def residuals(scene: Scene, sensordata: np.ndarray, targets: Targets) -> dict[str, np.ndarray]:
-    """All residuals, each (..., d), from (..., nsensordata)."""
-    ball_pos = scene.sensor(sensordata, "ball_pos")
-    hand_q = scene.sensor(sensordata, "hand_qpos")
-    ball_vel = scene.sensor(sensordata, "ball_linvel")
-    out = {
-        "in_hand": ball_pos - targets.in_hand_point,
-        "orientation": quat_difference(scene.sensor(sensordata, "ball_quat"), targets.ball_quat),
-        "linear_velocity": ball_vel,
-        "height": ball_pos[..., 2:3] - targets.height,
-        "flat_hand": hand_q - targets.flat_pose,
-        "hold_ball": hand_q - targets.hold_pose,
-        "faive_actuator": scene.sensor(sensordata, "hand_qvel"),
-    }
+def _arm_qvel(scene: Scene, sensordata: np.ndarray) -> np.ndarray:
     if "arm_qvel" in scene.sensors:
-        out["panda_actuator"] = scene.sensor(sensordata, "arm_qvel")
-    else:
-        out["panda_actuator"] = np.zeros((*sensordata.shape[:-1], 0))
+        return scene.sensor(sensordata, "arm_qvel")
+    return np.zeros((*sensordata.shape[:-1], 0))
+
+
+def _landing(scene: Scene, sensordata: np.ndarray, targets: Targets) -> np.ndarray:
     # a flip thrown too far lands off the palm after the horizon ends: cost it where it is thrown
-    out["landing"] = landing_point(ball_pos, ball_vel, scene.gravity_hand) - targets.in_hand_point[:2]
-    return out
+    ball_pos, ball_vel = scene.sensor(sensordata, "ball_pos"), scene.sensor(sensordata, "ball_linvel")
+    return landing_point(ball_pos, ball_vel, scene.gravity_hand) - targets.in_hand_point[:2]
+
+
+Residual = Callable[[Scene, np.ndarray, Targets], np.ndarray]
+
+RESIDUALS: dict[str, Residual] = {
+    "in_hand": lambda scene, data, targets: scene.sensor(data, "ball_pos") - targets.in_hand_point,
+    "orientation": lambda scene, data, targets: quat_difference(scene.sensor(data, "ball_quat"), targets.ball_quat),
+    "linear_velocity": lambda scene, data, targets: scene.sensor(data, "ball_linvel"),
+    "height": lambda scene, data, targets: scene.sensor(data, "ball_pos")[..., 2:3] - targets.height,
+    "flat_hand": lambda scene, data, targets: scene.sensor(data, "hand_qpos") - targets.flat_pose,
+    "hold_ball": lambda scene, data, targets: scene.sensor(data, "hand_qpos") - targets.hold_pose,
+    "faive_actuator": lambda scene, data, targets: scene.sensor(data, "hand_qvel"),
+    "panda_actuator": lambda scene, data, targets: _arm_qvel(scene, data),
+    "landing": _landing,
+}
+
+
+def residuals(
+    scene: Scene, sensordata: np.ndarray, targets: Targets, names: Iterable[str] | None = None
+) -> dict[str, np.ndarray]:
+    """The residuals of `names` (default: every term), each (..., d), from (..., nsensordata); the
+    objective asks only for the terms it weighs, so an unused term costs nothing in the hot loop."""
+    return {name: RESIDUALS[name](scene, sensordata, targets) for name in (RESIDUALS if names is None else names)}
