@@ -217,6 +217,16 @@ def test_sensor_blocks(arm):
     np.testing.assert_allclose(arm.sensor(data.sensordata, "hand_qpos"), HOLD_POSE)
 
 
+def test_gravity_in_the_hand_frame_follows_the_arms_tilt(arm):
+    data = _at_home(arm)
+    data.qpos[_qadr(arm.model, "panda_joint6")] += 0.3  # pitches the hand by 0.3 rad
+    mujoco.mj_forward(arm.model, data)
+    hand_to_world = data.site_xmat[arm.model.site("ball_target").id].reshape(3, 3)
+    measured = arm.gravity_in_hand(data.sensordata)
+    np.testing.assert_allclose(measured, hand_to_world.T @ arm.model.opt.gravity, atol=1e-12)
+    assert np.linalg.norm(measured - arm.gravity_hand) > 1.0  # not the home pose's
+
+
 def test_fixed_mount_has_no_arm():
     fixed = build_scene(SceneOptions())
     assert fixed.floor_z == pytest.approx(-0.25)

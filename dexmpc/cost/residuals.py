@@ -65,11 +65,12 @@ def axis_angle_quat(axis: np.ndarray, angle: float) -> np.ndarray:
 def landing_point(ball_pos: np.ndarray, ball_vel: np.ndarray, gravity: np.ndarray) -> np.ndarray:
     """Where a ball in free flight comes back down to its resting height (hand z = 0): (..., 2), the
     hand-frame x, y at the later root of z + v_z t + g_z t^2 / 2 = 0. A ball at rest lands where it
-    is; one below the plane, or that cannot reach it, lands where it would be at the apex (t >= 0)."""
-    gz = gravity[2]
+    is; one below the plane, or that cannot reach it, lands where it would be at the apex (t >= 0).
+    `gravity` in the hand frame: (3,), or (..., 3) per state where the hand tilts (on the arm)."""
+    gz = gravity[..., 2]
     z, vz = ball_pos[..., 2], ball_vel[..., 2]
     t = np.maximum((vz + np.sqrt(np.maximum(vz * vz - 2.0 * gz * z, 0.0))) / -gz, 0.0)[..., None]
-    return ball_pos[..., :2] + ball_vel[..., :2] * t + 0.5 * gravity[:2] * t * t
+    return ball_pos[..., :2] + ball_vel[..., :2] * t + 0.5 * gravity[..., :2] * t * t
 
 
 def _arm_qvel(scene: Scene, sensordata: np.ndarray) -> np.ndarray:
@@ -81,7 +82,7 @@ def _arm_qvel(scene: Scene, sensordata: np.ndarray) -> np.ndarray:
 def _landing(scene: Scene, sensordata: np.ndarray, targets: Targets) -> np.ndarray:
     # a flip thrown too far lands off the palm after the horizon ends: cost it where it is thrown
     ball_pos, ball_vel = scene.sensor(sensordata, "ball_pos"), scene.sensor(sensordata, "ball_linvel")
-    return landing_point(ball_pos, ball_vel, scene.gravity_hand) - targets.in_hand_point[:2]
+    return landing_point(ball_pos, ball_vel, scene.gravity_in_hand(sensordata)) - targets.in_hand_point[:2]
 
 
 Residual = Callable[[Scene, np.ndarray, Targets], np.ndarray]

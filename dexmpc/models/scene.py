@@ -33,6 +33,7 @@ ARM_CAMERA_XYAXES = [1, 0, 0, 0, 0.3, 0.95]
 LIGHT_OFFSET = np.array([0.1, -0.3, 0.6])
 ARM_QPOS_SENSORS = tuple(f"q_{name}" for name in panda.ACTUATED_JOINTS)
 ARM_QVEL_SENSORS = tuple(f"qd_{name}" for name in panda.ACTUATED_JOINTS)
+WORLD_UP_SENSOR = "world_up"  # on the arm: the world's +z in the moving hand frame
 
 
 @dataclass(frozen=True)
@@ -155,6 +156,14 @@ class Scene:
     def gravity_hand(self) -> np.ndarray:
         """Gravity in the hand frame (m/s^2) at the mount's pose (the arm's home pose on the arm)."""
         return self.hand_to_world.T @ self.model.opt.gravity
+
+    def gravity_in_hand(self, sensordata: np.ndarray) -> np.ndarray:
+        """Gravity in the hand frame at each state of (..., nsensordata): (..., 3) on the arm, whose
+        joints tilt the hand; the mount's constant (3,) on a fixed mount."""
+        if WORLD_UP_SENSOR not in self.sensors:
+            return self.gravity_hand
+        # every scene built here keeps MuJoCo's gravity along world z
+        return self.model.opt.gravity[2] * self.sensor(sensordata, WORLD_UP_SENSOR)
 
     def sensor(self, sensordata: np.ndarray, name: str) -> np.ndarray:
         """A named sensor's values from (..., nsensordata) arrays."""
@@ -399,6 +408,16 @@ def _add_arm_sensors(spec: mujoco.MjSpec) -> None:
     ):
         for name, sensor in zip(panda.ACTUATED_JOINTS, names, strict=True):
             spec.add_sensor(name=sensor, type=kind, objtype=joint, objname=name)
+    # the arm tilts the hand (joints 4 and 6 pitch it by up to +-0.5 rad): gravity in the hand frame
+    # changes along a rollout, so it is measured at each step (the world body's z axis)
+    spec.add_sensor(
+        name=WORLD_UP_SENSOR,
+        type=mujoco.mjtSensor.mjSENS_FRAMEZAXIS,
+        objtype=mujoco.mjtObj.mjOBJ_XBODY,
+        objname="world",
+        reftype=mujoco.mjtObj.mjOBJ_SITE,
+        refname="ball_target",
+    )
 
 
 def _sensor_slices(model: mujoco.MjModel) -> dict[str, slice]:
