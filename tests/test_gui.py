@@ -209,6 +209,16 @@ def test_log_controls_span_their_bounds():
     assert orientation.log and orientation.slider_range == (0.0, math.log10(2000.0))
 
 
+def test_a_task_gets_sliders_for_the_terms_it_offers_and_those_it_weighs():
+    from dexmpc.gui.controls import weight_controls
+
+    rolling = get_task_class("rolling").defaults_for()[0]
+    names = {c.term for c in weight_controls("rolling", rolling)}
+    assert "landing" not in names and "panda_actuator" not in names
+    weighed = rolling.model_copy(update={"weights": rolling.weights.model_copy(update={"landing": 5.0})})
+    assert "landing" in {c.term for c in weight_controls("rolling", weighed)}
+
+
 def test_every_weight_typed_by_a_websocket_client_reaches_the_planner():
     from dexmpc.gui.bench import bench_gui
 

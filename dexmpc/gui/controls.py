@@ -13,11 +13,13 @@ import math
 from dataclasses import dataclass
 from typing import get_args
 
+import numpy as np
 from pydantic.fields import FieldInfo
 
 from dexmpc.cost.weights import TERM_NAMES, ConfigError, CostConfig, cost_config_from_dict
 from dexmpc.planners.registry import field_limits, numeric_parameters
 from dexmpc.planners.sampling import SamplingConfig
+from dexmpc.tasks.registry import get_task_class
 from dexmpc.tuning.space import COMPONENTS, VECTOR_TERMS, Axis, SearchSpace, default_space_path, load_space
 
 UNNAMED_DECADES = 2.0  # a positive weight no space names: its value x/÷ 10^2
@@ -113,10 +115,15 @@ def _bounds(term: str, value: float, axis: Axis | None) -> tuple[float, float, b
 
 
 def weight_controls(task: str, cost: CostConfig) -> list[Control]:
-    """A control per weight (per component of a vector weight), in the order of Table II."""
+    """A control per weight (per component of a vector weight), in the order of Table II: the
+    terms the task offers for tuning, and any other its cost weighs (Panda Actuator without an
+    arm, or Landing on rolling, would be sliders that do nothing)."""
     space = task_space(task, cost)
+    offered = set(get_task_class(task).tunable_terms)
     controls = []
     for term in TERM_NAMES:
+        if term not in offered and not np.any(np.asarray(getattr(cost.weights, term), dtype=float)):
+            continue
         components: tuple[int | None, ...] = tuple(range(3)) if term in VECTOR_TERMS else (None,)
         for component in components:
             name = term if component is None else f"{term}_{COMPONENTS[component]}"
