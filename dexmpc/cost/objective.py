@@ -44,7 +44,7 @@ class Objective:
         norms = {name: cost.norms.get(name, DEFAULT_NORMS[name]) for name in TERM_NAMES}
         w = cost.weights
         weights = {name: np.atleast_1d(np.asarray(getattr(w, name), dtype=float)) for name in TERM_NAMES}
-        weighed = tuple(name for name in TERM_NAMES if np.any(weights[name]))  # the residuals to compute
+        weighed = w.weighed_terms()  # the residuals to compute
         self._terms: tuple[CostConfig, dict[str, NormChoice], dict[str, np.ndarray], tuple[str, ...]] = (
             cost,
             norms,

@@ -73,6 +73,11 @@ class Weights(BaseModel):
     panda_actuator: NonNegative = 0.0
     landing: NonNegative = 0.0  # not in the paper: where a ball in flight would come down (cost/residuals.py)
 
+    def weighed_terms(self) -> tuple[str, ...]:
+        """The terms with a non-zero weight (any component), in the order of TERM_NAMES."""
+        components = {name: getattr(self, name) for name in TERM_NAMES}
+        return tuple(name for name, w in components.items() if any(w if isinstance(w, tuple) else (w,)))
+
 
 class NormChoice(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)

@@ -13,7 +13,6 @@ import math
 from dataclasses import dataclass
 from typing import get_args
 
-import numpy as np
 from pydantic.fields import FieldInfo
 
 from dexmpc.cost.weights import TERM_NAMES, ConfigError, CostConfig, cost_config_from_dict
@@ -119,11 +118,9 @@ def weight_controls(task: str, cost: CostConfig) -> list[Control]:
     terms the task offers for tuning, and any other its cost weighs (Panda Actuator without an
     arm, or Landing on rolling, would be sliders that do nothing)."""
     space = task_space(task, cost)
-    offered = set(get_task_class(task).tunable_terms)
+    shown = set(get_task_class(task).tunable_terms) | set(cost.weights.weighed_terms())
     controls = []
-    for term in TERM_NAMES:
-        if term not in offered and not np.any(np.asarray(getattr(cost.weights, term), dtype=float)):
-            continue
+    for term in (t for t in TERM_NAMES if t in shown):
         components: tuple[int | None, ...] = tuple(range(3)) if term in VECTOR_TERMS else (None,)
         for component in components:
             name = term if component is None else f"{term}_{COMPONENTS[component]}"

@@ -400,7 +400,8 @@ def _add_sensors(spec: mujoco.MjSpec) -> None:
 
 
 def _add_arm_sensors(spec: mujoco.MjSpec) -> None:
-    """Positions, then velocities, of the arm's actuated joints (after the hand's sensors)."""
+    """Positions, then velocities, of the arm's actuated joints (after the hand's sensors), then the
+    world's up axis in the hand frame."""
     joint = mujoco.mjtObj.mjOBJ_JOINT
     for kind, names in (
         (mujoco.mjtSensor.mjSENS_JOINTPOS, ARM_QPOS_SENSORS),
