@@ -43,3 +43,40 @@ def test_the_axis_is_one_of_the_task_options():
         "in_hand_point": (0.0, 0.0, 0.0),
         "axis": "+x",
     }
+
+
+def test_flipping_in_real_time_plans_with_its_default_lookahead():
+    from dexmpc.runtime.episode import run_lookahead
+
+    assert run_lookahead(RunSpec("flipping", realtime=True)) == "auto"
+
+
+def test_a_given_lookahead_wins_over_the_tasks():
+    from dexmpc.runtime.episode import run_lookahead
+
+    assert run_lookahead(RunSpec("flipping", realtime=True, lookahead=0.05)) == 0.05
+
+
+def test_a_lookahead_of_zero_turns_the_tasks_off():
+    from dexmpc.runtime.episode import run_lookahead
+
+    assert run_lookahead(RunSpec("flipping", realtime=True, lookahead=0.0)) is None
+
+
+def test_the_run_records_the_lookahead_it_plans_with():
+    from dexmpc.runtime.episode import prepare
+
+    run = prepare(RunSpec("flipping", realtime=True))
+    assert (run.lookahead, run.config["lookahead"]) == ("auto", "auto")
+
+
+def test_lock_step_ignores_the_tasks_real_time_lookahead():
+    from dexmpc.runtime.episode import run_lookahead
+
+    assert run_lookahead(RunSpec("flipping")) is None
+
+
+def test_a_task_without_a_real_time_lookahead_plans_from_the_estimate():
+    from dexmpc.runtime.episode import run_lookahead
+
+    assert run_lookahead(RunSpec("rolling", realtime=True)) is None

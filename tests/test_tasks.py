@@ -560,3 +560,14 @@ def test_a_hold_pose_of_the_wrong_length_is_one_line(tmp_path):
         class Short(RollingTask):
             name = "rolling_short"
             defaults_file = data
+
+
+@pytest.mark.parametrize("value", ['"soon"', "-0.1", "true"])
+def test_a_bad_real_time_lookahead_in_the_task_data_is_one_line(tmp_path, value):
+    data = tmp_path / "lookahead.toml"
+    data.write_text(f"[realtime]\nlookahead = {value}\n")
+    with pytest.raises(TaskError, match=r"^rolling_lookahead defaults \[realtime\]: lookahead must be 'auto' or seconds >= 0"):
+
+        class Lookahead(RollingTask):
+            name = "rolling_lookahead"
+            defaults_file = data

@@ -239,7 +239,7 @@ def _run_spec(args: argparse.Namespace) -> object:
         joint_feedback="ekf" if args.joint_feedback == "ekf" else False,
         nthread=args.nthread,
         log_path=args.log,
-        lookahead=args.lookahead or None,
+        lookahead=args.lookahead,
         ball_offset=args.ball_offset,
     )
 

@@ -245,7 +245,7 @@ def run_hand(spec: Any, bridge: BridgeOptions, *, world: Any = None) -> dict:
         watchdog = Watchdog(pose, bridge.watchdog, frame_time=plant.frame_time)
         loop = ClosedLoop(
             task, run.planner, seed=spec.seed, nthread=spec.nthread, plant=plant, estimator=run.estimator,
-            recorder=recorder, guard=watchdog, lookahead=spec.lookahead,
+            recorder=recorder, guard=watchdog, lookahead=run.lookahead,
         )
         if world is not None:
             world.go()

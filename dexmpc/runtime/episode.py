@@ -33,7 +33,7 @@ from dexmpc.planners.registry import planner_config
 from dexmpc.planners.sampling import SamplingConfig
 from dexmpc.plants.sim import SimPlant
 from dexmpc.plants.twin import build_plant, perturb_model
-from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop, StepRecorder
+from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop, StepRecorder, check_lookahead
 from dexmpc.runtime.outputs import interrupts_held, to_jsonable
 from dexmpc.runtime.spec import DEFAULT_DURATION_S, RunSpec
 from dexmpc.tasks.base import EpisodeLog
@@ -157,6 +157,7 @@ class _Prepared:
     config: dict
     plant: SimPlant
     estimator: Any
+    lookahead: float | str | None = None  # real time: the spec's, else the task's default (None: off)
 
 
 def closed_loop(run: _Prepared, spec: RunSpec, recorder: StepRecorder | None = None) -> ClosedLoop:
@@ -170,14 +171,28 @@ def closed_loop(run: _Prepared, spec: RunSpec, recorder: StepRecorder | None = N
         plant=run.plant,
         estimator=run.estimator,
         recorder=recorder,
-        lookahead=spec.lookahead,
+        lookahead=run.lookahead,
     )
+
+
+def run_lookahead(spec: RunSpec) -> float | str | None:
+    """The lookahead a run plans with: the spec's, else in real time the task's default
+    (`Task.realtime_lookahead`); 0 and None are off (None). ConfigError, one line, for a bad one."""
+    value = spec.lookahead
+    if value is None and spec.realtime:
+        value = get_task_class(spec.task).realtime_lookahead
+    try:
+        value = check_lookahead(value)
+    except ValueError as exc:
+        raise ConfigError(f"{spec.task}: {exc}") from None
+    return None if value == 0 else value
 
 
 def prepare(spec: RunSpec) -> _Prepared:
     """Cost, scene, task and planner config for `spec` (TaskError, ConfigError or ModelLoadError,
     one line, for bad options, weights or models)."""
     cls = get_task_class(spec.task)
+    lookahead = run_lookahead(spec)
     options = spec.options
     cost = spec.cost
     if cost is None:
@@ -229,14 +244,14 @@ def prepare(spec: RunSpec) -> _Prepared:
         "seed": int(spec.seed),
         "duration_s": float(duration),
         "mode": "realtime" if spec.realtime else "lockstep",
-        **({"lookahead": spec.lookahead} if spec.lookahead is not None else {}),
+        **({"lookahead": lookahead} if lookahead is not None else {}),
         "plant": {**plant.describe(), "feedback": estimator.describe()},
     }
     if spec.ball_offset is not None:
         config["plant"]["feedback"]["ball_offset_from"] = "measured" if spec.ball_offset == "measure" else "given"
     if calibration is not None:
         config["hand_params"] = {"hand": calibration.hand, "physics": calibration.physics}
-    return _Prepared(scene, task, planner_config, float(duration), config, plant, estimator)
+    return _Prepared(scene, task, planner_config, float(duration), config, plant, estimator, lookahead)
 
 
 class _Media:

@@ -108,6 +108,9 @@ class Task(ABC):
     flat_pose: ClassVar[np.ndarray] = FLAT_POSE  # Flat Hand's pose
     hold_pose: ClassVar[np.ndarray] = HOLD_POSE  # the hand's starting pose and Hold Ball's target
     in_hand_point: ClassVar[np.ndarray] = np.zeros(3)  # In Hand's point, from the palm's optimal point
+    # in real time, plan from the estimate predicted this far ahead ("auto" or seconds) unless the run
+    # says otherwise; None: from the estimate itself. Set from the [realtime] table of defaults_file
+    realtime_lookahead: ClassVar[float | str | None] = None
 
     # the cost terms this task uses: the weights search spaces and proposers may set (the arm's and
     # Landing, whose ball never flies off its own accord, only where a task says so)
@@ -135,6 +138,8 @@ class Task(ABC):
             cls.hold_pose = _pose(targets["hold_pose"], f"{what} hold_pose")
         if "in_hand_point" in targets:
             cls.in_hand_point = _point(targets["in_hand_point"], f"{what} in_hand_point")
+        if "lookahead" in data.get("realtime", {}):
+            cls.realtime_lookahead = _lookahead(data["realtime"]["lookahead"], f"{cls.name} defaults [realtime]")
 
     def __init__(
         self,
@@ -384,6 +389,16 @@ def _option_defaults(cls: type[Task], option: str, value: str) -> tuple[CostConf
     cost = _cost(_merged(data, {"weights": table.get("weights", {})}), what)
     planner = _planner(table.get("planner", {}), what, base=cls.planner_defaults)
     return cost, planner
+
+
+def _lookahead(value: object, what: str) -> float | str:
+    """A default real-time lookahead: "auto" or seconds >= 0; TaskError in one line otherwise (the
+    runtime checks its upper bound when a run uses it)."""
+    if value == "auto":
+        return "auto"
+    if isinstance(value, bool) or not isinstance(value, int | float) or not (math.isfinite(value) and value >= 0):
+        raise TaskError(f"{what}: lookahead must be 'auto' or seconds >= 0 (got {value!r})")
+    return float(value)
 
 
 def _pose(value: Sequence[float], what: str) -> np.ndarray:
