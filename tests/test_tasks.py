@@ -566,7 +566,8 @@ def test_a_hold_pose_of_the_wrong_length_is_one_line(tmp_path):
 def test_a_bad_real_time_lookahead_in_the_task_data_is_one_line(tmp_path, value):
     data = tmp_path / "lookahead.toml"
     data.write_text(f"[realtime]\nlookahead = {value}\n")
-    with pytest.raises(TaskError, match=r"^rolling_lookahead defaults \[realtime\]: lookahead must be 'auto' or seconds >= 0"):
+    expected = r"^rolling_lookahead defaults \[realtime\]: lookahead must be 'auto' or seconds >= 0"
+    with pytest.raises(TaskError, match=expected):
 
         class Lookahead(RollingTask):
             name = "rolling_lookahead"
