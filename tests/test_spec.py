@@ -80,3 +80,9 @@ def test_a_task_without_a_real_time_lookahead_plans_from_the_estimate():
     from dexmpc.runtime.episode import run_lookahead
 
     assert run_lookahead(RunSpec("rolling", realtime=True)) is None
+
+
+def test_the_arm_turns_the_hand_alones_lookahead_off():
+    from dexmpc.runtime.episode import run_lookahead
+
+    assert run_lookahead(RunSpec("flipping_arm", realtime=True)) is None
