@@ -40,7 +40,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     gui.add_argument("--nthread", type=integer(1), help="rollout threads (default: CPU count)")
     gui.add_argument(
         "--lookahead", type=lookahead, metavar="auto|S",
-        help="plan from the estimate predicted ahead by S seconds with the plan in flight, or auto",
+        help="plan from the estimate predicted ahead by S seconds with the plan in flight, auto, or 0 (off); "
+        "default: the task's (flipping's: auto)",
     )  # fmt: skip
     add_plant_arguments(gui)
     add_planner_arguments(gui)

@@ -84,10 +84,10 @@ class Task(ABC):
     """A task: the plant's goal, its defaults (TOML data) and what the rest of dexmpc reads of it.
 
     Declarations read by eval, search, adapt and the CLI (a new task sets those that apply):
-    `defaults_file` (weights, norms, planner, targets, the paper's weights and Table III row),
-    `tunable_terms`, `metric_names`, `score` with `score_formula` and `score_metrics`,
-    `eval_episodes`, `until_done_text`, `metrics_text`, `plot_series`, `description`,
-    `prompt_notes` and `adapt_goal`.
+    `defaults_file` (weights, norms, planner, targets, real time's lookahead, the paper's weights
+    and Table III row), `tunable_terms`, `metric_names`, `score` with `score_formula` and
+    `score_metrics`, `eval_episodes`, `until_done_text`, `metrics_text`, `plot_series`,
+    `description`, `prompt_notes` and `adapt_goal`.
     """
 
     name: str = ""
