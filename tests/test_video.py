@@ -212,9 +212,15 @@ def test_an_interrupt_during_a_frame_write_leaves_a_video_with_every_frame(tmp_p
         time.sleep(0.2)
         os.kill(ffmpeg, signal.SIGCONT)
 
+    # Ctrl-C's own handler, as in a terminal: a job started in the background (`cmd &` from a
+    # script) inherits SIGINT ignored, and Python then installs none
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     os.kill(ffmpeg, signal.SIGSTOP)
     threading.Timer(0.3, interrupt_then_resume).start()
-    with pytest.raises(KeyboardInterrupt):
-        rec.capture(data)  # blocks in the write until ffmpeg resumes
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            rec.capture(data)  # blocks in the write until ffmpeg resumes
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert rec.close() == out
     assert len(_read_mp4(out)) == rec.frame_count == 2
