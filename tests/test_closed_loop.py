@@ -219,9 +219,9 @@ def test_the_auto_lookahead_is_the_median_time_plans_took_to_be_ready(scene):
         loop.close()
 
 
-@pytest.mark.parametrize("value", [-0.1, 0.6, "soon"])
+@pytest.mark.parametrize("value", [-0.1, 0.6, "soon", True, float("nan")])
 def test_a_bad_lookahead_is_refused(value):
-    from dexmpc.runtime.closed_loop import check_lookahead
+    from dexmpc.planners.sampling import check_lookahead
 
     with pytest.raises(ValueError, match="lookahead must be 'auto' or seconds"):
         check_lookahead(value)

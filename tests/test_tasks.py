@@ -562,11 +562,11 @@ def test_a_hold_pose_of_the_wrong_length_is_one_line(tmp_path):
             defaults_file = data
 
 
-@pytest.mark.parametrize("value", ['"soon"', "-0.1", "true"])
+@pytest.mark.parametrize("value", ['"soon"', "-0.1", "true", "0.6"])
 def test_a_bad_real_time_lookahead_in_the_task_data_is_one_line(tmp_path, value):
     data = tmp_path / "lookahead.toml"
     data.write_text(f"[realtime]\nlookahead = {value}\n")
-    expected = r"^rolling_lookahead defaults \[realtime\]: lookahead must be 'auto' or seconds >= 0"
+    expected = r"^rolling_lookahead defaults \[realtime\]: lookahead must be 'auto' or seconds in \[0, 0.5\]"
     with pytest.raises(TaskError, match=expected):
 
         class Lookahead(RollingTask):

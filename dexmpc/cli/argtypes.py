@@ -138,7 +138,7 @@ duration_seconds = number(what="number of seconds", high=MAX_DURATION_S)  # simu
 
 def lookahead(text: str) -> float | str:
     """--lookahead: 'auto' or seconds in [0, MAX_LOOKAHEAD_S]."""
-    from dexmpc.runtime.closed_loop import MAX_LOOKAHEAD_S
+    from dexmpc.planners.sampling import MAX_LOOKAHEAD_S
 
     if text == "auto":
         return text

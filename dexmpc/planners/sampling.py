@@ -14,6 +14,7 @@ the split follows hydrax's sample_knots / update_params.
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -31,6 +32,7 @@ from dexmpc.planners.rollout_backend import RolloutBackend
 CostFn = Callable[[np.ndarray], np.ndarray]
 
 DIVERGED_STATE = 1e4  # |state| beyond this counts as a blown-up simulation
+MAX_LOOKAHEAD_S = 0.5  # the furthest a real-time run predicts its estimate ahead (`predict`)
 
 
 class SamplingConfig(BaseModel):
@@ -260,6 +262,20 @@ class SamplingPlanner(ABC):
         best = int(np.argmin(costs))
         self.nominal = (times, self.update(candidates, costs))
         return PlanResult(costs=costs, best=best, best_sensordata=best_sensordata[best].copy())
+
+
+def check_lookahead(value: object) -> float | str | None:
+    """A real-time lookahead (how far `predict` looks ahead): None (off), "auto" (as long as plans
+    take to be ready) or seconds in [0, MAX_LOOKAHEAD_S]; ValueError in one line otherwise."""
+    if value is None or value == "auto":
+        return value
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, int | float)
+        or not (math.isfinite(value) and 0.0 <= value <= MAX_LOOKAHEAD_S)
+    ):
+        raise ValueError(f"lookahead must be 'auto' or seconds in [0, {MAX_LOOKAHEAD_S:g}] (got {value!r})")
+    return float(value)
 
 
 def _rollout_costs(cost: CostFn, states: np.ndarray, sensordata: np.ndarray) -> np.ndarray:

@@ -23,7 +23,7 @@ from dexmpc.estimation.base import Estimate, Estimator
 from dexmpc.estimation.full_state import FullStateEstimator
 from dexmpc.planners.registry import build_planner
 from dexmpc.planners.rollout_backend import RolloutBackend
-from dexmpc.planners.sampling import PlanResult, SamplingConfig
+from dexmpc.planners.sampling import MAX_LOOKAHEAD_S, PlanResult, SamplingConfig, check_lookahead
 from dexmpc.plants.base import Observation, Plant
 from dexmpc.plants.sim import MAX_PLANT_DIVERGENCES, PlantDiverged, SimPlant
 from dexmpc.tasks.base import EpisodeLog, Task
@@ -31,7 +31,6 @@ from dexmpc.tasks.base import EpisodeLog, Task
 __all__ = ["CONTROL_HZ", "MAX_PLANT_DIVERGENCES", "ClosedLoop", "EpisodeResult", "PlantDiverged", "StepCallback"]
 
 CONTROL_HZ = 30.0
-MAX_LOOKAHEAD_S = 0.5
 LOOKAHEAD_WINDOW = 30  # plans whose readiness sets the "auto" lookahead
 
 StepCallback = Callable[[Plant, float], None]  # called with the plant after each control period
@@ -371,15 +370,6 @@ class ClosedLoop:
 def _spline_of(config: SamplingConfig) -> tuple[int, int, int]:
     """What a plan's knots mean: their count, the spline's order and the horizon they span."""
     return (config.num_knots, config.order, config.horizon)
-
-
-def check_lookahead(value: float | str | None) -> float | str | None:
-    """A real-time lookahead: None (off), "auto" or seconds in [0, 0.5]; ValueError (one line) otherwise."""
-    if value is None or value == "auto":
-        return value
-    if isinstance(value, str) or not 0.0 <= float(value) <= MAX_LOOKAHEAD_S:
-        raise ValueError(f"lookahead must be 'auto' or seconds in [0, {MAX_LOOKAHEAD_S:g}] (got {value!r})")
-    return float(value)
 
 
 def _new_steps() -> dict[str, list[float]]:

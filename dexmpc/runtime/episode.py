@@ -30,10 +30,10 @@ from dexmpc.estimation import build_estimator
 from dexmpc.estimation.offset import OffsetUnmeasurable, measure_ball_offset
 from dexmpc.models.scene import Scene, SceneOptions, build_scene
 from dexmpc.planners.registry import planner_config
-from dexmpc.planners.sampling import SamplingConfig
+from dexmpc.planners.sampling import SamplingConfig, check_lookahead
 from dexmpc.plants.sim import SimPlant
 from dexmpc.plants.twin import build_plant, perturb_model
-from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop, StepRecorder, check_lookahead
+from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop, StepRecorder
 from dexmpc.runtime.outputs import interrupts_held, to_jsonable
 from dexmpc.runtime.spec import DEFAULT_DURATION_S, RunSpec
 from dexmpc.tasks.base import EpisodeLog

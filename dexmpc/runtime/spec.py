@@ -14,8 +14,9 @@ from dexmpc.cost.weights import ConfigError, CostConfig
 from dexmpc.estimation import FEEDBACK_MODES
 from dexmpc.estimation.offset import check_offset
 from dexmpc.hardware.ekf import JointEKFConfig
+from dexmpc.planners.sampling import check_lookahead
 from dexmpc.plants.twin import PlantSpec
-from dexmpc.runtime.closed_loop import CONTROL_HZ, check_lookahead
+from dexmpc.runtime.closed_loop import CONTROL_HZ
 from dexmpc.runtime.outputs import check_output_path
 from dexmpc.sensing.markers import MarkerNoise
 from dexmpc.sensing.tracker import TrackerConfig

@@ -20,7 +20,7 @@ from dexmpc.cost.weights import TERM_NAMES, ConfigError, CostConfig, Weights
 from dexmpc.models.p0_params import ACTUATOR_NAMES
 from dexmpc.models.scene import FLOOR_DEPTH, Scene
 from dexmpc.planners.registry import planner_config
-from dexmpc.planners.sampling import SamplingConfig
+from dexmpc.planners.sampling import SamplingConfig, check_lookahead
 
 # A relaxed cupped hand that cradles the ball on a palm tilted fingertips-down (rad, per actuator).
 HOLD_POSE = np.array([1.2, 0.0, 0.3, 0.4, 0.6, 0.4, 0.6, 0.4, 0.6, 0.4, 0.6])
@@ -392,13 +392,11 @@ def _option_defaults(cls: type[Task], option: str, value: str) -> tuple[CostConf
 
 
 def _lookahead(value: object, what: str) -> float | str:
-    """A default real-time lookahead: "auto" or seconds >= 0; TaskError in one line otherwise (the
-    runtime checks its upper bound when a run uses it)."""
-    if value == "auto":
-        return "auto"
-    if isinstance(value, bool) or not isinstance(value, int | float) or not (math.isfinite(value) and value >= 0):
-        raise TaskError(f"{what}: lookahead must be 'auto' or seconds >= 0 (got {value!r})")
-    return float(value)
+    """A default real-time lookahead: "auto" or seconds (`check_lookahead`); TaskError in one line otherwise."""
+    try:
+        return check_lookahead(value)
+    except ValueError as exc:
+        raise TaskError(f"{what}: {exc}") from None
 
 
 def _pose(value: Sequence[float], what: str) -> np.ndarray:
