@@ -314,6 +314,16 @@ def test_quat_difference_matches_mju_subquat():
     np.testing.assert_allclose(quat_difference(qa[:3], qa[:3]), 0.0, atol=1e-12)
 
 
+def test_quat_difference_to_one_target_gives_the_general_products_bits():
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=(6, 25, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    target = rng.normal(size=4)
+    target /= np.linalg.norm(target)
+    # a target per quaternion goes through quat_multiply; one target through the gathered products
+    np.testing.assert_array_equal(quat_difference(q, target), quat_difference(q, np.broadcast_to(target, q.shape)))
+
+
 # ---------------------------------------------------------------- weights validation
 
 

@@ -121,6 +121,18 @@ def test_all_diverged_keeps_the_retimed_nominal(scene, backend, start_state, nam
     np.testing.assert_array_equal(planner.knots, np.tile(HOLD_POSE, (3, 1)))
 
 
+def test_a_rollout_whose_state_blows_up_or_turns_nan_costs_inf():
+    from dexmpc.planners.sampling import DIVERGED_STATE, _rollout_costs
+
+    states = np.zeros((4, 3, 5))
+    states[..., 0] = 1e6  # column 0 is the time: never a divergence
+    states[1, 2, 3] = 2 * DIVERGED_STATE
+    states[2, 0, 1] = -2 * DIVERGED_STATE
+    states[3, 1, 4] = np.nan
+    costs = _rollout_costs(lambda sd: np.arange(1.0, 5.0), states, np.zeros((4, 3, 2)))
+    np.testing.assert_array_equal(costs, [1.0, np.inf, np.inf, np.inf])
+
+
 @pytest.mark.parametrize("name", list(PLANNERS))
 def test_each_planner_lowers_the_cost_of_its_nominal_on_a_small_rolling_problem(scene, backend, start_state, name):
     """Eight iterations from one state and time: the nominal (candidate 0) ends cheaper than it began."""

@@ -7,6 +7,7 @@ so J scales with T and weights tuned at one T carry over only roughly to another
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -28,6 +29,22 @@ DEFAULT_NORMS: dict[str, NormChoice] = {
 }
 
 
+@dataclass(frozen=True)
+class _Axes:
+    """A per-axis weight vector as the objective applies it: the axes with a weight, their
+    weights, and which of them are rewards (negative: signed quadratic; None if none is)."""
+
+    columns: np.ndarray
+    weights: np.ndarray
+    rewarded: np.ndarray | None
+
+
+def _axes(weight: np.ndarray) -> _Axes:
+    columns = np.flatnonzero(weight != 0.0)
+    rewarded = weight[columns] < 0.0
+    return _Axes(columns, weight[columns], rewarded if rewarded.any() else None)
+
+
 class Objective:
     """Evaluates the cost of sensor trajectories for one weight set and the task's targets."""
 
@@ -45,12 +62,10 @@ class Objective:
         w = cost.weights
         weights = {name: np.atleast_1d(np.asarray(getattr(w, name), dtype=float)) for name in TERM_NAMES}
         weighed = w.weighed_terms()  # the residuals to compute
-        self._terms: tuple[CostConfig, dict[str, NormChoice], dict[str, np.ndarray], tuple[str, ...]] = (
-            cost,
-            norms,
-            weights,
-            weighed,
-        )
+        per_axis = {name: _axes(weight) for name, weight in weights.items() if weight.size > 1}
+        self._terms: tuple[
+            CostConfig, dict[str, NormChoice], dict[str, np.ndarray], tuple[str, ...], dict[str, _Axes]
+        ] = (cost, norms, weights, weighed, per_axis)
 
     @property
     def cost(self) -> CostConfig:
@@ -70,8 +85,10 @@ class Objective:
         """Per-term running cost, each shaped like sensordata without its last axis."""
         return self._term_costs(sensordata, self._terms)  # one read: a concurrent set_cost applies from the next call
 
-    def _term_costs(self, sensordata: np.ndarray, terms: tuple) -> dict[str, np.ndarray]:
-        _cost, norms, weights, weighed = terms
+    def _term_costs(self, sensordata: np.ndarray, terms: tuple, every_term: bool = True) -> dict[str, np.ndarray]:
+        """Per-term costs in TERM_NAMES order; `every_term=False` leaves out the terms that cost
+        nothing (unweighed, or no residual on this scene) instead of giving them zeros."""
+        _cost, norms, weights, weighed, per_axis = terms
         res = residuals(self.scene, sensordata, self.targets, weighed)
         shape = sensordata.shape[:-1]
         out: dict[str, np.ndarray] = {}
@@ -79,24 +96,25 @@ class Objective:
             weight = weights[name]
             r = res.get(name)
             if r is None or r.shape[-1] == 0:
-                out[name] = np.zeros(shape)
+                if every_term:
+                    out[name] = np.zeros(shape)
                 continue
             choice = norms[name]
             norm = NORMS[choice.name]
             if weight.size == 1:
                 out[name] = weight[0] * norm(r, choice.param)
                 continue
-            # per-axis weights: sum_j w_j n(r_j); negative velocity weights reward +v_j
-            total = np.zeros(shape)
-            for j, w_j in enumerate(weight):
-                if w_j == 0.0:
-                    continue
-                component = r[..., j : j + 1]
-                if w_j < 0.0:
-                    total += w_j * signed_quadratic(component)
-                else:
-                    total += w_j * norm(component, choice.param)
-            out[name] = total
+            # per-axis weights: sum_j w_j n(r_j) over the weighed axes j in order; negative
+            # velocity weights reward +v_j. The norm of each component alone, all at once.
+            axes = per_axis[name]
+            if axes.columns.size == 0:
+                out[name] = np.zeros(shape)
+                continue
+            components = r[..., axes.columns, None]
+            each = norm(components, choice.param)
+            if axes.rewarded is not None:
+                each = np.where(axes.rewarded, signed_quadratic(components), each)
+            out[name] = (axes.weights * each).sum(axis=-1)
         return out
 
     def __call__(self, sensordata: np.ndarray) -> np.ndarray:
@@ -104,4 +122,8 @@ class Objective:
         terms = self._terms
         if terms is not self._evaluated[0]:  # a planner's first evaluation with a new set (its latency)
             self._evaluated = (terms, time.perf_counter())
-        return sum(self._term_costs(sensordata, terms).values()).sum(axis=-1)
+        # the zeros of the unused terms would add nothing (x + 0.0 is x): the same sum, bit for bit
+        running = sum(self._term_costs(sensordata, terms, every_term=False).values())
+        if isinstance(running, int):  # nothing weighed
+            return np.zeros(sensordata.shape[:-2])
+        return running.sum(axis=-1)

@@ -45,12 +45,26 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     )
 
 
+# conj(t) * q as quat_multiply writes it, for one target t: component c of the product is
+# sum_i SIGNS[c, i] * conj(t)_i * q[PRODUCT_INDEX[c, i]], summed in i's order
+PRODUCT_INDEX = np.array([[0, 1, 2, 3], [1, 0, 3, 2], [2, 3, 0, 1], [3, 2, 1, 0]])
+SIGNS = np.array([[1.0, -1.0, -1.0, -1.0], [1.0, 1.0, 1.0, -1.0], [1.0, -1.0, 1.0, 1.0], [1.0, 1.0, -1.0, 1.0]])
+
+
 def quat_difference(q: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """Rotation vector (axis * angle, rad) taking `target` to `q`, in [0, pi] (like mju_subQuat)."""
-    err = quat_multiply(quat_conjugate(target), q)
+    """Rotation vector (axis * angle, rad) taking `target` to `q`, in [0, pi] (like mju_subQuat).
+
+    For one target quaternion (the hot loop's orientation residual) the product conj(target) * q
+    is one gather, one multiply and one sum: the products and sums of quat_multiply in its order
+    (the same bits) in 3 array operations instead of 28."""
+    target = np.asarray(target, dtype=float)
+    if target.shape == (4,):
+        err = (q[..., PRODUCT_INDEX] * (SIGNS * quat_conjugate(target))).sum(axis=-1)
+    else:
+        err = quat_multiply(quat_conjugate(target), q)
     err = np.where(err[..., :1] < 0, -err, err)  # shortest way round
     vec = err[..., 1:]
-    sin_half = np.linalg.norm(vec, axis=-1, keepdims=True)
+    sin_half = np.sqrt(np.sum(vec * vec, axis=-1, keepdims=True))
     angle = 2.0 * np.arctan2(sin_half, err[..., :1])
     scale = np.where(sin_half > 1e-12, angle / np.maximum(sin_half, 1e-12), 2.0)
     return vec * scale

@@ -70,10 +70,13 @@ def temperature_for(costs: np.ndarray, ess: float) -> float:
     linear interpolation of log lambda between the two grid points around `ess`."""
     costs = np.asarray(costs, dtype=float)
     gaps = costs[np.isfinite(costs)]
-    positive = gaps[gaps > gaps.min()] - gaps.min() if gaps.size else gaps
+    if gaps.size == 0:
+        return 1.0
+    lowest = gaps.min()
+    positive = gaps[gaps > lowest] - lowest
     if positive.size == 0:  # all equal: every lambda gives the same (uniform) weights
         return 1.0
-    gaps = gaps - gaps.min()
+    gaps = gaps - lowest
     target = min(ess, float(gaps.size))
     lo, hi = np.log(positive.min()) - SPAN_NATS, np.log(positive.max()) + SPAN_NATS
     logs = lo + (hi - lo) * _UNIT
@@ -107,4 +110,6 @@ class MPPI(SamplingPlanner):
     def update(self, candidates: np.ndarray, costs: np.ndarray) -> np.ndarray:
         if not np.isfinite(costs).any():
             return candidates[0]
-        return np.tensordot(self.weights(costs), candidates, axes=1)
+        # tensordot(weights, candidates, axes=1)'s own product, without its bookkeeping
+        k = candidates.shape[0]
+        return np.dot(self.weights(costs).reshape(1, k), candidates.reshape(k, -1)).reshape(candidates.shape[1:])

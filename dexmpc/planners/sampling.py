@@ -281,7 +281,10 @@ def check_lookahead(value: object) -> float | str | None:
 def _rollout_costs(cost: CostFn, states: np.ndarray, sensordata: np.ndarray) -> np.ndarray:
     """Each rollout's cost (N,), +inf where it diverged (non-finite cost or exploding state)."""
     costs = np.asarray(cost(sensordata), dtype=float)
-    # column 0 of a full-physics state is the time
-    bad = ~np.isfinite(costs) | ~np.all(np.abs(states[..., 1:]) < DIVERGED_STATE, axis=(1, 2))
+    # column 0 of a full-physics state is the time; max and min (NaN-propagating) read the states
+    # without the temporaries of |state| < limit
+    physics = states[..., 1:]
+    inside = (physics.max(axis=(1, 2)) < DIVERGED_STATE) & (physics.min(axis=(1, 2)) > -DIVERGED_STATE)
+    bad = ~np.isfinite(costs) | ~inside
     costs[bad] = np.inf
     return costs
