@@ -4,7 +4,9 @@ All timings start from a realistic state: the rolling task's closed loop runs `w
 first (ball in the palm, hand near the hold pose, targets updated) and every measurement then
 plans from that plant state. One `RolloutBackend` (one thread pool) serves every measurement, so
 planner iterations and raw rollouts run on the same threads. Planner and rollout calls alternate,
-so a machine whose load changes during the run affects both alike.
+so a machine whose load changes during the run affects both alike, and each raw call rolls out
+again the very batch (state, controls, models) the planner iteration before it rolled out, so the
+ratio is the planner's own work and not a difference in what was simulated.
 """
 
 from __future__ import annotations
@@ -22,7 +24,6 @@ from pydantic import ValidationError
 
 from dexmpc.cost.weights import ConfigError, validation_message
 from dexmpc.models.scene import SceneOptions, build_scene
-from dexmpc.planners import spline
 from dexmpc.planners.registry import build_planner, planner_config
 from dexmpc.planners.rollout_backend import RolloutBackend
 from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop
@@ -76,6 +77,20 @@ class _Measurement:
     rollout_s: float
 
 
+class _RecordingBackend(RolloutBackend):
+    """Keeps the arguments of its last rollout batch, so the raw rollouts the planner is compared
+    with are the very ones it ran: how long a rollout takes depends on its controls (contacts), and
+    the nominal a planner iterates to is its own (PS's best candidate, MPPI's and CEM's means)."""
+
+    last_batch: tuple = ()
+
+    def run(
+        self, initial_state: np.ndarray, controls: np.ndarray, models: list[mujoco.MjModel] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        self.last_batch = (initial_state, controls, models)
+        return super().run(initial_state, controls, models)
+
+
 class PlannerBench:
     """Times a planner's iterate (`planner`: ps, mppi or cem, with the rolling task's shared
     settings and its own defaults) and RolloutBackend.run from one warmed-up rolling state."""
@@ -107,7 +122,7 @@ class PlannerBench:
             self.ctrl = warm.plant.data.ctrl.copy()
         finally:
             warm.close()
-        self.backend = RolloutBackend(self.scene.model, nthread)
+        self.backend = _RecordingBackend(self.scene.model, nthread)
         self.seed = seed
 
     @property
@@ -126,18 +141,10 @@ class PlannerBench:
         config = planner_config(update, self.base_config)
         planner = build_planner(config, self.backend, self.scene.ctrl_low, self.scene.ctrl_high, seed=self.seed)
         planner.reset(self.ctrl, self.now)
-        times, candidates = planner.sample(self.now)
-        steps = self.now + np.arange(config.horizon) * planner.dt
-        controls = np.ascontiguousarray(spline.evaluate(times, candidates, steps, config.order))
         objective = self.task.objective
 
-        variants = planner.variants
-
-        def raw() -> None:  # the same K (x R) rollouts, without the planner around them
-            if variants is None:
-                self.backend.run(self.state, controls)
-            else:
-                self.backend.run_variants(self.state, controls, variants.models, variants.delays)
+        def raw() -> None:  # the rollouts the planner's last iteration ran, without the planner around them
+            self.backend.run(*self.backend.last_batch)
 
         planner.iterate(self.state, self.now, objective)  # allocates the (K, T) buffers
         raw()
