@@ -139,6 +139,10 @@ class SamplingPlanner(ABC):
         self.dt = backend.model.opt.timestep
         self.span = config.horizon * self.dt
         self.rng = np.random.default_rng(seed)
+        # the knots' and the rollout steps' times after now, the same every iteration
+        s = config.num_knots
+        self._knot_offsets = np.arange(s) * self.span / (s - 1) if s > 1 else np.zeros(1)
+        self._step_offsets = np.arange(config.horizon) * self.dt
         shared = config.shared_noise_actuators
         if shared is not None and any(i >= self.low.size for i in shared):
             raise ValueError(f"shared_noise_actuators {list(shared)}: there are only {self.low.size} actuators")
@@ -192,8 +196,7 @@ class SamplingPlanner(ABC):
         self.reset_params()
 
     def _knot_times(self, now: float) -> np.ndarray:
-        s = self.config.num_knots
-        return now + (np.arange(s) * self.span / (s - 1) if s > 1 else np.zeros(1))
+        return now + self._knot_offsets
 
     def action(self, time: float) -> np.ndarray:
         """The nominal's control at `time`."""
@@ -245,7 +248,7 @@ class SamplingPlanner(ABC):
         """One planning iteration from `state` at time `now`; updates the nominal."""
         cfg = self.config
         times, candidates = self.sample(now)
-        steps = now + np.arange(cfg.horizon) * self.dt
+        steps = now + self._step_offsets
         controls = spline.evaluate(times, candidates, steps, cfg.order)
         if self.variants is None:
             states, sensordata = self.backend.run(state, controls)
