@@ -106,10 +106,7 @@ class Objective:
                 continue
             # per-axis weights: sum_j w_j n(r_j) over the weighed axes j in order; negative
             # velocity weights reward +v_j. The norm of each component alone, all at once.
-            axes = per_axis[name]
-            if axes.columns.size == 0:
-                out[name] = np.zeros(shape)
-                continue
+            axes = per_axis[name]  # a weighed term: at least one axis has a weight
             components = r[..., axes.columns, None]
             each = norm(components, choice.param)
             if axes.rewarded is not None:
