@@ -48,15 +48,46 @@ class MPPIConfig(SamplingConfig):
         )
 
 
+def _finite_gaps(costs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the finite candidates' mask, their costs minus the lowest of them)."""
+    finite = np.isfinite(costs)
+    good = costs[finite]
+    return finite, (good - good.min() if good.size else good)
+
+
+def _weights(finite: np.ndarray, gaps: np.ndarray, temperature: float) -> np.ndarray:
+    if not gaps.size:
+        return np.full(finite.shape, 1.0 / finite.size)
+    if gaps.size == finite.size:  # none diverged: the exponentials are the weights' array itself
+        weights = np.exp(-gaps / temperature)
+    else:
+        weights = np.zeros(finite.shape)
+        weights[finite] = np.exp(-gaps / temperature)
+    return weights / weights.sum()
+
+
+def _temperature(gaps: np.ndarray, ess: float) -> float:
+    """The lambda for the finite candidates' `gaps` (see `temperature_for`)."""
+    if gaps.size == 0:
+        return 1.0
+    largest = gaps.max()
+    if largest == 0.0:  # all equal: every lambda gives the same (uniform) weights
+        return 1.0
+    target = min(ess, float(gaps.size))
+    lo, hi = np.log(gaps[gaps > 0.0].min()) - SPAN_NATS, np.log(largest) + SPAN_NATS
+    logs = lo + (hi - lo) * _UNIT
+    w = np.exp(-gaps[None, :] / np.exp(logs)[:, None])  # (GRID, n), unnormalised
+    ess_at = np.square(w.sum(axis=1)) / np.square(w).sum(axis=1)
+    i = int(np.searchsorted(ess_at, target))
+    if i == 0 or i == GRID:
+        return float(np.exp(logs[min(i, GRID - 1)]))
+    share = (target - ess_at[i - 1]) / (ess_at[i] - ess_at[i - 1])
+    return float(np.exp(logs[i - 1] + share * (logs[i] - logs[i - 1])))
+
+
 def mppi_weights(costs: np.ndarray, temperature: float) -> np.ndarray:
     """Normalised weights exp(-(J - min J) / lambda), 0 for non-finite J; uniform if all are non-finite."""
-    costs = np.asarray(costs, dtype=float)
-    finite = np.isfinite(costs)
-    weights = np.zeros(costs.shape)
-    if not finite.any():
-        return np.full(costs.shape, 1.0 / costs.size)
-    weights[finite] = np.exp(-(costs[finite] - costs[finite].min()) / temperature)
-    return weights / weights.sum()
+    return _weights(*_finite_gaps(np.asarray(costs, dtype=float)), temperature)
 
 
 def effective_sample_size(weights: np.ndarray) -> float:
@@ -68,25 +99,7 @@ def temperature_for(costs: np.ndarray, ess: float) -> float:
     """The lambda whose weights have an effective sample size of `ess` (capped at the finite
     candidates): the ESS on a log-spaced grid of lambdas at once (it rises with lambda), then
     linear interpolation of log lambda between the two grid points around `ess`."""
-    costs = np.asarray(costs, dtype=float)
-    gaps = costs[np.isfinite(costs)]
-    if gaps.size == 0:
-        return 1.0
-    lowest = gaps.min()
-    positive = gaps[gaps > lowest] - lowest
-    if positive.size == 0:  # all equal: every lambda gives the same (uniform) weights
-        return 1.0
-    gaps = gaps - lowest
-    target = min(ess, float(gaps.size))
-    lo, hi = np.log(positive.min()) - SPAN_NATS, np.log(positive.max()) + SPAN_NATS
-    logs = lo + (hi - lo) * _UNIT
-    w = np.exp(-gaps[None, :] / np.exp(logs)[:, None])  # (GRID, n), unnormalised
-    ess_at = np.square(w.sum(axis=1)) / np.square(w).sum(axis=1)
-    i = int(np.searchsorted(ess_at, target))
-    if i == 0 or i == GRID:
-        return float(np.exp(logs[min(i, GRID - 1)]))
-    share = (target - ess_at[i - 1]) / (ess_at[i] - ess_at[i - 1])
-    return float(np.exp(logs[i - 1] + share * (logs[i] - logs[i - 1])))
+    return _temperature(_finite_gaps(np.asarray(costs, dtype=float))[1], ess)
 
 
 class MPPI(SamplingPlanner):
@@ -101,15 +114,21 @@ class MPPI(SamplingPlanner):
 
     def weights(self, costs: np.ndarray) -> np.ndarray:
         """This iteration's weights (and lambda, kept in `temperature`)."""
+        finite, gaps = _finite_gaps(np.asarray(costs, dtype=float))
+        return self._weights_of(finite, gaps)
+
+    def _weights_of(self, finite: np.ndarray, gaps: np.ndarray) -> np.ndarray:
         lam = self.config.temperature
         if lam is None:
-            lam = temperature_for(costs, self.config.ess_fraction * np.isfinite(costs).sum())
+            lam = _temperature(gaps, self.config.ess_fraction * gaps.size)
         self.temperature = lam
-        return mppi_weights(costs, lam)
+        return _weights(finite, gaps, lam)
 
     def update(self, candidates: np.ndarray, costs: np.ndarray) -> np.ndarray:
-        if not np.isfinite(costs).any():
+        finite, gaps = _finite_gaps(costs)
+        if not gaps.size:
             return candidates[0]
         # tensordot(weights, candidates, axes=1)'s own product, without its bookkeeping
         k = candidates.shape[0]
-        return np.dot(self.weights(costs).reshape(1, k), candidates.reshape(k, -1)).reshape(candidates.shape[1:])
+        weights = self._weights_of(finite, gaps)
+        return np.dot(weights.reshape(1, k), candidates.reshape(k, -1)).reshape(candidates.shape[1:])
