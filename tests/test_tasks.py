@@ -11,11 +11,12 @@ import numpy as np
 import pytest
 
 from dexmpc.cli.main import main
+from dexmpc.models.p0_params import HandParams
 from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.runtime.episode import run_task
 from dexmpc.runtime.spec import RunSpec
 from dexmpc.tasks import catching
-from dexmpc.tasks.base import TaskError
+from dexmpc.tasks.base import SETTLE_S, TaskError, settled_point
 from dexmpc.tasks.catching import GRAVITY, CatchingTask, ThrowDistribution, sample_throw, wilson_interval
 from dexmpc.tasks.flip_metrics import LAND_HEIGHT, LEAVE_HEIGHT, count_flips, flip_metrics
 from dexmpc.tasks.flipping import FlippingArmTask, FlippingTask
@@ -387,6 +388,7 @@ def test_a_task_that_stops_early_reports_the_time_it_ran(monkeypatch):
         (["run", "flipping", "--in-hand-point", "-0.02,0"], "--in-hand-point"),
         (["run", "rolling", "--in-hand-point", "0,nan,0"], "--in-hand-point"),
         (["run", "catching", "--in-hand-point", "a,b,c"], "--in-hand-point"),
+        (["run", "rolling", "--in-hand-point", "rest"], "--in-hand-point"),
         (["run", "rolling", "--hold-pose", "thumb_cmc"], "--hold-pose"),
         (["run", "rolling", "--hold-pose", "thumb_cmc=inf"], "--hold-pose"),
         (["run", "rolling", "--hold-pose", "thumb=0.6", "--duration", "0.05"], "unknown actuator 'thumb'"),
@@ -425,6 +427,33 @@ def test_in_hand_point_flag_sets_the_tasks_target(task, value, expected, tmp_pat
     argv += ["--throws", "1"] if task == "catching" else []
     assert main(argv) == 0
     assert json.loads(out.read_text())["config"]["task_options"]["in_hand_point_m"] == pytest.approx(expected)
+
+
+def test_settled_in_hand_point_is_where_the_ball_rests_on_the_held_hand():
+    tilted = build_scene(SceneOptions(hand_params=HandParams(palm_tilt_deg=20.0)))
+    task = RollingTask(tilted, in_hand_point="settled")
+    point = task.targets.in_hand_point
+    data = mujoco.MjData(tilted.model)
+    tilted.reset(data)
+    tilted.set_hand_pose(data, task.initial_ctrl())
+    for _ in range(round(SETTLE_S / tilted.model.opt.timestep)):
+        mujoco.mj_step(tilted.model, data)
+    mujoco.mj_forward(tilted.model, data)
+    np.testing.assert_array_equal(point, tilted.sensor(data.sensordata, "ball_pos"))
+    assert point[0] > 0.01  # down the slope, toward the fingertips
+
+
+def test_settled_in_hand_point_flag_is_recorded_as_its_point(tmp_path):
+    out = tmp_path / "out.json"
+    argv = ["run", "rolling", "--duration", "0.05", "--nthread", "1", "--in-hand-point", "settled", "--json", str(out)]
+    assert main(argv) == 0
+    recorded = json.loads(out.read_text())["config"]["task_options"]["in_hand_point_m"]
+    assert recorded == pytest.approx(settled_point(build_scene(), RollingTask(build_scene()).initial_ctrl()).tolist())
+
+
+def test_in_hand_point_word_other_than_settled_is_a_task_error(scene):
+    with pytest.raises(TaskError, match="settled"):
+        RollingTask(scene, in_hand_point="rest")
 
 
 def test_hold_pose_flag_changes_the_named_actuators_of_the_start_pose(tmp_path):

@@ -106,6 +106,11 @@ def point3(text: str) -> tuple[float, float, float]:
     return (values[0], values[1], values[2])
 
 
+def point3_or_settled(text: str) -> tuple[float, float, float] | str:
+    """X,Y,Z (see point3) or the word `settled`."""
+    return "settled" if text.strip() == "settled" else point3(text)
+
+
 def named_angles(text: str) -> dict[str, float]:
     """NAME=RAD,...: actuator angles by name (the names are checked by the task)."""
     out: dict[str, float] = {}

@@ -57,7 +57,7 @@ from dexmpc.cli.argtypes import (
     named_angles,
     non_negative_seconds,
     number,
-    point3,
+    point3_or_settled,
     seed,
 )
 from dexmpc.cli.planner_args import add_planner_arguments, planner_overrides
@@ -152,10 +152,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--in-hand-point",
-        metavar="X,Y,Z",
-        type=point3,
-        help="In Hand's target in metres, hand frame, from the palm's optimal point (default: the task's; "
-        "flipping: -0.02,0,0)",
+        metavar="X,Y,Z|settled",
+        type=point3_or_settled,
+        help="In Hand's target in metres, hand frame, from the palm's optimal point, or 'settled': where the "
+        "ball comes to rest on the planner's own hand held at its pose (default: the task's; flipping: -0.02,0,0)",
     )
     run.add_argument(
         "--hold-pose",

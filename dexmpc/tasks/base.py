@@ -145,13 +145,20 @@ class Task(ABC):
         self,
         scene: Scene,
         cost: CostConfig | None = None,
-        in_hand_point: Sequence[float] | None = None,
+        in_hand_point: Sequence[float] | str | None = None,
         hold_pose: Mapping[str, float] | None = None,
     ) -> None:
         self.scene = scene
         self.cost = cost or self.default_cost
-        point = self.in_hand_point if in_hand_point is None else _point(in_hand_point, "in_hand_point")
         pose = self.hold_pose if hold_pose is None else _pose_with(self.hold_pose, hold_pose)
+        if in_hand_point is None:
+            point = self.in_hand_point
+        elif isinstance(in_hand_point, str):
+            if in_hand_point != SETTLED:
+                raise TaskError(f"in_hand_point must be three numbers in metres or {SETTLED!r} (got {in_hand_point!r})")
+            point = settled_point(scene, np.concatenate([pose, scene.arm_home]))
+        else:
+            point = _point(in_hand_point, "in_hand_point")
         self.targets = Targets(hold_pose=pose.copy(), flat_pose=self.flat_pose.copy(), in_hand_point=point.copy())
         self.objective = Objective(scene, self.cost, self.targets)
 
@@ -427,6 +434,30 @@ def _pose_with(pose: np.ndarray, changes: Mapping[str, float]) -> np.ndarray:
             raise TaskError(f"hold_pose: {name} must be a finite angle in rad (got {angle!r})")
         out[ACTUATOR_NAMES.index(name)] = value
     return out
+
+
+SETTLED = "settled"  # In Hand's point where the ball comes to rest on the planner's own hand
+SETTLE_S = 3.0  # how long `settled_point` lets the ball roll on the held hand
+
+
+def settled_point(scene: Scene, ctrl: np.ndarray, seconds: float = SETTLE_S) -> np.ndarray:
+    """Where the ball comes to rest on `scene`'s hand held at `ctrl` (hand, then arm): its
+    `ball_pos` (hand frame, from the palm's optimal point) `seconds` after a reset. On a palm that
+    a calibration sloped, the ball rolls off the optimal point into the fingers; an In Hand target
+    there asks the planner to roll it where it lies rather than hold it up the slope."""
+    data = mujoco.MjData(scene.model)
+    scene.reset(data)
+    ctrl = np.clip(ctrl, scene.ctrl_low, scene.ctrl_high)
+    scene.set_hand_pose(data, ctrl[: len(ACTUATOR_NAMES)])
+    data.ctrl[:] = ctrl
+    mujoco.mj_forward(scene.model, data)
+    for _ in range(round(seconds / scene.model.opt.timestep)):
+        mujoco.mj_step(scene.model, data)
+    mujoco.mj_forward(scene.model, data)
+    point = scene.sensor(data.sensordata, "ball_pos").copy()
+    if not np.all(np.isfinite(point)):
+        raise TaskError("the ball does not come to rest on this hand (in_hand_point = 'settled')")
+    return point
 
 
 def _point(value: Sequence[float], what: str) -> np.ndarray:
