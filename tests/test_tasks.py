@@ -451,6 +451,12 @@ def test_settled_in_hand_point_flag_is_recorded_as_its_point(tmp_path):
     assert recorded == pytest.approx(settled_point(build_scene(), RollingTask(build_scene()).initial_ctrl()).tolist())
 
 
+def test_settled_in_hand_point_on_the_arm_holds_the_arm_at_home():
+    arm = build_scene(SceneOptions(arm=True))
+    task = FlippingArmTask(arm, in_hand_point="settled")
+    np.testing.assert_array_equal(task.targets.in_hand_point, settled_point(arm, task.initial_ctrl()))
+
+
 def test_in_hand_point_word_other_than_settled_is_a_task_error(scene):
     with pytest.raises(TaskError, match="settled"):
         RollingTask(scene, in_hand_point="rest")

@@ -447,9 +447,7 @@ def settled_point(scene: Scene, ctrl: np.ndarray, seconds: float = SETTLE_S) -> 
     there asks the planner to roll it where it lies rather than hold it up the slope."""
     data = mujoco.MjData(scene.model)
     scene.reset(data)
-    ctrl = np.clip(ctrl, scene.ctrl_low, scene.ctrl_high)
-    scene.set_hand_pose(data, ctrl[: len(ACTUATOR_NAMES)])
-    data.ctrl[:] = ctrl
+    scene.set_hand_pose(data, np.clip(ctrl, scene.ctrl_low, scene.ctrl_high))  # and commands it
     mujoco.mj_forward(scene.model, data)
     for _ in range(round(seconds / scene.model.opt.timestep)):
         mujoco.mj_step(scene.model, data)
