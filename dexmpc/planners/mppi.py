@@ -112,12 +112,8 @@ class MPPI(SamplingPlanner):
     def sample_knots(self, centre: np.ndarray) -> np.ndarray:
         return self.around(centre, self.noise_scale)
 
-    def weights(self, costs: np.ndarray) -> np.ndarray:
-        """This iteration's weights (and lambda, kept in `temperature`)."""
-        finite, gaps = _finite_gaps(np.asarray(costs, dtype=float))
-        return self._weights_of(finite, gaps)
-
     def _weights_of(self, finite: np.ndarray, gaps: np.ndarray) -> np.ndarray:
+        """This iteration's weights from `_finite_gaps` of its costs (and lambda, kept in `temperature`)."""
         lam = self.config.temperature
         if lam is None:
             lam = _temperature(gaps, self.config.ess_fraction * gaps.size)
