@@ -180,6 +180,41 @@ def test_a_resumed_study_runs_only_the_remaining_trials(perturbed_log, tmp_path,
     assert capsys.readouterr().err.count("trial ") == 1
 
 
+def _start_file(tmp_path, friction: float, tilt_deg: float = 4.0):
+    start = tmp_path / "start.toml"
+    start.write_text(f"[hand]\npalm_tilt_deg = {tilt_deg}\n[physics]\nfriction = {friction}\n")
+    return start
+
+
+def test_a_refined_calibration_begins_at_its_starts_error(perturbed_log, tmp_path):
+    import tomllib
+
+    from dexmpc.calibration.fit import Problem, load_parameters
+    from dexmpc.calibration.params import load_hand_params
+
+    start, out = _start_file(tmp_path, friction=0.6), tmp_path / "params.toml"
+    assert _calibrate(perturbed_log, out, "--start", str(start), "--stride", "4") == 0
+    direct = Problem([load_log(perturbed_log)], 0.25, 4, load_hand_params(start))
+    expected = direct.error_mm([load_parameters()["friction"]], {"friction": 0.6})
+    assert tomllib.loads(out.read_text())["fit"]["fit_before_mm"] == pytest.approx(expected, abs=1e-3)
+
+
+def test_a_refined_calibration_keeps_what_its_start_sets_and_it_does_not_fit(perturbed_log, tmp_path):
+    from dexmpc.calibration.params import load_hand_params
+
+    start, out = _start_file(tmp_path, friction=0.6, tilt_deg=4.0), tmp_path / "params.toml"
+    assert _calibrate(perturbed_log, out, "--start", str(start)) == 0
+    assert load_hand_params(out).hand.palm_tilt_deg == 4.0
+
+
+def test_a_start_outside_the_bounds_is_one_line_and_overwrites_nothing(perturbed_log, tmp_path, capsys):
+    start, out = _start_file(tmp_path, friction=5.0), tmp_path / "params.toml"
+    out.write_text("kept")
+    assert _calibrate(perturbed_log, out, "--start", str(start)) == 2
+    error = one_error_line(capsys.readouterr().err)
+    assert ("friction = 5 lies outside its bounds" in error, out.read_text()) == (True, "kept")
+
+
 def test_a_file_that_is_not_a_log_is_one_line_and_overwrites_nothing(tmp_path, capsys):
     fake, out = tmp_path / "fake.npz", tmp_path / "params.toml"
     fake.write_text("not a log")

@@ -3,7 +3,8 @@
 The parameters and their bounds are data (parameters.toml, or a file of the same form); a candidate
 is scored by the mean 0.25-s prediction error (replay.py) over the fit logs' windows. The study
 lives in an Optuna storage (SQLite with --study), so a run stopped half-way resumes; its first
-trial is the model as it is (every parameter at its default), the "before".
+trial is the model as it is (every parameter at its default, or at an earlier calibration's
+values given as the start), the "before".
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from dexmpc.calibration.log import RunLog
-from dexmpc.calibration.params import overridable_fields
+from dexmpc.calibration.params import HandCalibration, overridable_fields
 from dexmpc.calibration.replay import Windows, errors_mm, log_windows, predict
 from dexmpc.cost.weights import ConfigError, read_toml
 from dexmpc.models.official import ModelLoadError
@@ -50,9 +51,13 @@ class Parameter:
     @property
     def default(self) -> float:
         """The value that leaves the model as it is."""
+        return self.value_in(None)
+
+    def value_in(self, start: HandCalibration | None) -> float:
+        """The value in an earlier calibration `start` (None: our drawing's model)."""
         if self.target == "physics":
-            return 1.0
-        value = getattr(HandParams(), self.field)
+            return float(start.physics.get(self.field, 1.0)) if start else 1.0
+        value = getattr(start.hand if start else HandParams(), self.field)
         return float(value[self.index] if self.index is not None else value)
 
 
@@ -158,11 +163,26 @@ def select_parameters(
     return chosen
 
 
-def overrides(params: Sequence[Parameter], values: dict[str, float]) -> tuple[dict[str, Any], dict[str, float]]:
-    """(HandParams overrides, physics factors) of a candidate `values` {name: value}."""
-    hand: dict[str, Any] = {}
-    physics: dict[str, float] = {}
-    defaults = HandParams()
+def start_values(params: Sequence[Parameter], start: HandCalibration | None) -> dict[str, float]:
+    """The parameters' values in `start` (None: our drawing's), where the fit begins; ConfigError
+    (one line) for a value outside its bounds."""
+    values = {p.name: p.value_in(start) for p in params}
+    for p in params:
+        if not p.low <= values[p.name] <= p.high:
+            raise ConfigError(
+                f"the start's {p.name} = {values[p.name]:g} lies outside its bounds [{p.low:g}, {p.high:g}]"
+            )
+    return values
+
+
+def overrides(
+    params: Sequence[Parameter], values: dict[str, float], start: HandCalibration | None = None
+) -> tuple[dict[str, Any], dict[str, float]]:
+    """(HandParams overrides, physics factors) of a candidate `values` {name: value}: the fitted
+    parameters over what `start` (an earlier calibration, or None) sets."""
+    hand: dict[str, Any] = start.hand_overrides() if start else {}
+    physics: dict[str, float] = dict(start.physics) if start else {}
+    defaults = start.hand if start else HandParams()
     for p in params:
         value = float(values[p.name])
         if p.target == "physics":
@@ -196,13 +216,16 @@ def candidate_scene(log: RunLog, hand: dict[str, Any], physics: dict[str, float]
 class Problem:
     """The prediction error of candidates over a set of logs' windows."""
 
-    def __init__(self, logs: Sequence[RunLog], window_s: float, stride: int = 1) -> None:
+    def __init__(
+        self, logs: Sequence[RunLog], window_s: float, stride: int = 1, start: HandCalibration | None = None
+    ) -> None:
+        self.start = start  # an earlier calibration the candidates change (None: our drawing's model)
         self.windows = [log_windows(log, window_s, stride) for log in logs]
         if not any(len(w.starts) for w in self.windows):
             raise ConfigError(f"the logs have no {window_s:g}-s window with an observed ball (too short?)")
 
     def predictions(self, params: Sequence[Parameter], values: dict[str, float]) -> list[np.ndarray]:
-        hand, physics = overrides(params, values)
+        hand, physics = overrides(params, values, self.start)
         return [predict(candidate_scene(w.log, hand, physics), w) for w in self.windows]
 
     def error_mm(self, params: Sequence[Parameter], values: dict[str, float]) -> float:
@@ -244,13 +267,14 @@ def _optuna() -> Any:
 
 
 def fit(problem: Problem, settings: FitSettings, on_trial: Callable[[int, float], None] | None = None) -> FitResult:
-    """CMA-ES over `settings.params` from their defaults until the study has `trials` finished
-    trials (a resumed study runs only the rest); ConfigError for a study of another fit."""
+    """CMA-ES over `settings.params` from their values in `problem.start` (our model's, without one)
+    until the study has `trials` finished trials (a resumed study runs only the rest); ConfigError
+    for a study of another fit or a start outside the bounds."""
     optuna = _optuna()
     from optuna.trial import TrialState
 
     params = settings.params
-    defaults = {p.name: p.default for p in params}
+    defaults = start_values(params, problem.start)
     storage = None
     if settings.storage:
         from dexmpc.tuning.search import _make_storage
@@ -306,4 +330,5 @@ __all__ = [
     "load_parameters",
     "overrides",
     "select_parameters",
+    "start_values",
 ]

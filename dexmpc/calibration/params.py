@@ -32,6 +32,14 @@ class HandCalibration:
     hand: HandParams = field(default_factory=HandParams)
     physics: dict[str, float] = field(default_factory=dict)
 
+    def hand_overrides(self) -> dict[str, Any]:
+        """The overridable HandParams values that differ from the drawing's (what its [hand] sets)."""
+        return {
+            key: getattr(self.hand, key)
+            for key, value in overridable_fields().items()
+            if getattr(self.hand, key) != value
+        }
+
 
 def overridable_fields() -> dict[str, Any]:
     """HandParams fields a file may set, with their defaults: numbers and tuples of numbers (not

@@ -2,7 +2,7 @@
 
     dexmpc calibrate LOG... --out params.toml [--holdout LOG...] [--window 0.25] [--trials N]
                      [--workers W] [--study FILE.db] [--plot PNG] [--params NAME,...]
-                     [--parameters FILE] [--stride N] [--seed S]
+                     [--parameters FILE] [--stride N] [--seed S] [--start PARAMS.toml]
 
 Running the same command again with the same --study resumes the fit.
 """
@@ -25,9 +25,10 @@ from dexmpc.calibration.fit import (
     load_parameters,
     overrides,
     select_parameters,
+    start_values,
 )
 from dexmpc.calibration.log import RunLog, load_log
-from dexmpc.calibration.params import write_hand_params
+from dexmpc.calibration.params import load_hand_params, write_hand_params
 from dexmpc.cli import PROG
 from dexmpc.cli.argtypes import integer, interval, seed
 from dexmpc.cost.weights import ConfigError
@@ -73,6 +74,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     cal.add_argument("--parameters", metavar="FILE", help="parameter table with bounds (default: the shipped one)")
     cal.add_argument("--stride", type=integer(1, 1000), default=2, help="a window every N logged steps (default: 2)")
     cal.add_argument("--seed", type=seed, default=0, help="the sampler's seed (default: 0)")
+    cal.add_argument(
+        "--start",
+        metavar="PARAMS.toml",
+        help="refine an earlier calibration: the fit starts at its values (the 'before'), and what it sets "
+        "that is not fitted stays as it is (default: our drawing's model)",
+    )
     cal.set_defaults(func=run)
     return cal
 
@@ -86,17 +93,25 @@ def run(args: argparse.Namespace) -> int:
     check_output_path(args.plot, "plot", (".png",))
     check_output_path(args.study, "study", (".db",))
     table = load_parameters(args.parameters)
+    start = load_hand_params(args.start) if args.start else None
     logs = [load_log(path) for path in args.logs]
     holdout = [load_log(path) for path in args.holdout]
     params = select_parameters(table, args.params, logs)
-    fit_problem = Problem(logs, args.window, args.stride)
-    holdout_problem = Problem(holdout, args.window, args.stride) if holdout else None
+    before = start_values(params, start)  # ConfigError for a start outside the bounds, before any fit
+    fit_problem = Problem(logs, args.window, args.stride, start)
+    holdout_problem = Problem(holdout, args.window, args.stride, start) if holdout else None
     fingerprint = {
         "logs": [str(Path(p).resolve()) for p in args.logs],
         "window_s": args.window,
         "stride": args.stride,
         "params": {p.name: [p.low, p.high, p.log] for p in params},
     }
+    if start is not None:  # a study resumed with another start is another fit
+        hand, physics = overrides(params, before, start)
+        fingerprint["start"] = {
+            "hand": {k: list(v) if isinstance(v, tuple) else v for k, v in hand.items()},
+            "physics": physics,
+        }
     storage = f"sqlite:///{Path(args.study).expanduser().resolve()}" if args.study else None
     settings = FitSettings(params, args.trials, args.workers, storage, args.seed, fingerprint)
     print(
@@ -109,25 +124,25 @@ def run(args: argparse.Namespace) -> int:
         print(f"trial {number}: {error:.3f} mm", file=sys.stderr, flush=True)
 
     result = fit(fit_problem, settings, on_trial=on_trial)
-    defaults = {p.name: p.default for p in params}
     report = {
-        "fit_before_mm": fit_problem.error_mm(params, defaults),
+        "fit_before_mm": fit_problem.error_mm(params, before),
         "fit_after_mm": result.error_mm,
-        "holdout_before_mm": _errors(holdout_problem, params, defaults),
+        "holdout_before_mm": _errors(holdout_problem, params, before),
         "holdout_after_mm": _errors(holdout_problem, params, result.values),
     }
-    hand, physics = overrides(params, result.values)
+    hand, physics = overrides(params, result.values, start)
     fit_table = {
         "window_s": args.window,
         "trials": result.trials,
         "logs": [str(p) for p in args.logs],
         "holdout": [str(p) for p in args.holdout],
+        **({"start": str(args.start)} if args.start else {}),
         **{k: round(v, 4) for k, v in report.items() if v is not None},
     }
     write_hand_params(args.out, hand, physics, fit_table)
     if args.plot:
-        _plot(args.plot, holdout_problem or fit_problem, params, defaults, result.values)
-    _print_report(params, result.values, report, args, Console())
+        _plot(args.plot, holdout_problem or fit_problem, params, before, result.values)
+    _print_report(params, before, result.values, report, args, Console())
     return 0
 
 
@@ -164,7 +179,7 @@ def _plot(path: str, problem: Problem, params: list[Parameter], before: dict, af
 
 
 def _print_report(
-    params: list[Parameter], values: dict, report: dict, args: argparse.Namespace, console: Console
+    params: list[Parameter], before: dict, values: dict, report: dict, args: argparse.Namespace, console: Console
 ) -> None:
     table = Table(show_header=True, header_style="bold", title=f"calibration ({args.window:g}-s prediction error)")
     table.add_column("")
@@ -175,7 +190,7 @@ def _print_report(
         table.add_row("held-out logs (mm)", f"{report['holdout_before_mm']:.3f}", f"{report['holdout_after_mm']:.3f}")
     table.add_section()
     for p in params:
-        table.add_row(p.name, f"{p.default:.4g}", f"{values[p.name]:.4g}")
+        table.add_row(p.name, f"{before[p.name]:.4g}", f"{values[p.name]:.4g}")
     console.print(table)
     print(f"parameters: {args.out}")
     if args.plot:
