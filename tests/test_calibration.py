@@ -257,3 +257,10 @@ def test_the_plot_is_written(perturbed_log, tmp_path):
     plot = tmp_path / "fit.png"
     assert _calibrate(perturbed_log, tmp_path / "params.toml", "--plot", str(plot)) == 0
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_shipped_twin_calibration_is_a_hand_parameter_file_with_a_sloped_palm(repo_root):
+    from dexmpc.calibration.params import load_hand_params
+
+    calibration = load_hand_params(repo_root / "examples" / "twin" / "hand.toml")
+    assert calibration.hand.palm_tilt_deg > 20.0

@@ -433,3 +433,13 @@ def test_example_weight_files_set_every_term_they_name(path):
     for term, value in named.items():
         got = getattr(cost.weights, term)
         np.testing.assert_allclose(np.atleast_1d(got), np.atleast_1d(value), err_msg=f"{path.name}: {term}")
+
+
+def test_the_twin_rolling_example_plans_with_mppi_and_a_lighter_orientation(scene):
+    from dexmpc.runtime.episode import file_planner
+    from dexmpc.tasks.rolling import RollingTask
+
+    path = Path(__file__).resolve().parent.parent / "examples" / "twin" / "rolling_-y.toml"
+    cost, planner = RollingTask.defaults_for(axis="-y")
+    loaded = (file_planner(path, planner, scene.model).name, load_cost_config(path, cost).weights.orientation)
+    assert loaded == ("mppi", 50.0)
