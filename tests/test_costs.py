@@ -435,11 +435,12 @@ def test_example_weight_files_set_every_term_they_name(path):
         np.testing.assert_allclose(np.atleast_1d(got), np.atleast_1d(value), err_msg=f"{path.name}: {term}")
 
 
-def test_the_twin_rolling_example_plans_with_mppi_and_a_lighter_orientation(scene):
+@pytest.mark.parametrize("axis, orientation", [("-y", 50.0), ("+y", 30.0)])
+def test_the_twin_rolling_examples_plan_with_mppi_and_their_own_orientation_weight(scene, axis, orientation):
     from dexmpc.runtime.episode import file_planner
     from dexmpc.tasks.rolling import RollingTask
 
-    path = Path(__file__).resolve().parent.parent / "examples" / "twin" / "rolling_-y.toml"
-    cost, planner = RollingTask.defaults_for(axis="-y")
+    path = Path(__file__).resolve().parent.parent / "examples" / "twin" / f"rolling_{axis}.toml"
+    cost, planner = RollingTask.defaults_for(axis=axis)
     loaded = (file_planner(path, planner, scene.model).name, load_cost_config(path, cost).weights.orientation)
-    assert loaded == ("mppi", 50.0)
+    assert loaded == ("mppi", orientation)
