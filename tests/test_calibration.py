@@ -190,12 +190,13 @@ def test_a_refined_calibration_begins_at_its_starts_error(perturbed_log, tmp_pat
     import tomllib
 
     from dexmpc.calibration.fit import Problem, load_parameters
-    from dexmpc.calibration.params import load_hand_params
 
-    start, out = _start_file(tmp_path, friction=0.6), tmp_path / "params.toml"
+    start, out = _start_file(tmp_path, friction=0.6, tilt_deg=4.0), tmp_path / "params.toml"
     assert _calibrate(perturbed_log, out, "--start", str(start), "--stride", "4") == 0
-    direct = Problem([load_log(perturbed_log)], 0.25, 4, load_hand_params(start))
-    expected = direct.error_mm([load_parameters()["friction"]], {"friction": 0.6})
+    # the start's model replayed without the start mechanism: both of its values given directly
+    table = load_parameters()
+    direct = Problem([load_log(perturbed_log)], 0.25, 4)
+    expected = direct.error_mm([table["palm_tilt_deg"], table["friction"]], {"palm_tilt_deg": 4.0, "friction": 0.6})
     assert tomllib.loads(out.read_text())["fit"]["fit_before_mm"] == pytest.approx(expected, abs=1e-3)
 
 

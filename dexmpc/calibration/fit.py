@@ -180,7 +180,7 @@ def overrides(
 ) -> tuple[dict[str, Any], dict[str, float]]:
     """(HandParams overrides, physics factors) of a candidate `values` {name: value}: the fitted
     parameters over what `start` (an earlier calibration, or None) sets."""
-    hand: dict[str, Any] = start.hand_overrides() if start else {}
+    hand: dict[str, Any] = start.hand_changes() if start else {}
     physics: dict[str, float] = dict(start.physics) if start else {}
     defaults = start.hand if start else HandParams()
     for p in params:

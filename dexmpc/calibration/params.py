@@ -32,8 +32,9 @@ class HandCalibration:
     hand: HandParams = field(default_factory=HandParams)
     physics: dict[str, float] = field(default_factory=dict)
 
-    def hand_overrides(self) -> dict[str, Any]:
-        """The overridable HandParams values that differ from the drawing's (what its [hand] sets)."""
+    def hand_changes(self) -> dict[str, Any]:
+        """The overridable HandParams values that differ from the drawing's (what its [hand] set;
+        `hand_overrides` below reads such a table)."""
         return {
             key: getattr(self.hand, key)
             for key, value in overridable_fields().items()
