@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 
+import mujoco
 import numpy as np
 import pytest
 from conftest import one_error_line
@@ -93,6 +94,14 @@ def test_a_palm_tilt_turns_the_palm_geom():
     flat = build_scene().model.geom("palm").quat.copy()
     tilted = build_scene(SceneOptions(hand_params=replace(HandParams(), palm_tilt_deg=27.0))).model.geom("palm").quat
     assert not np.allclose(flat, tilted)
+
+
+def test_a_palm_roll_raises_the_palms_pinky_side():
+    """+palm_roll_deg turns the palm's normal toward the thumb (-y): its pinky side (+y) stands higher."""
+    quat = build_scene(SceneOptions(hand_params=replace(HandParams(), palm_roll_deg=10.0))).model.geom("palm").quat
+    rotation = np.empty(9)
+    mujoco.mju_quat2Mat(rotation, quat)
+    assert rotation.reshape(3, 3)[:, 2] == pytest.approx([0.0, -np.sin(np.radians(10.0)), np.cos(np.radians(10.0))])
 
 
 def test_a_knuckle_offset_moves_the_finger_bases():

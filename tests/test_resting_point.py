@@ -18,8 +18,10 @@ from dexmpc.models.scene import Scene, SceneOptions, build_scene
 PENETRATION_ALLOWED = 0.001  # m: a contact may be this deep at the resting point, no deeper
 TOUCH_WITHIN = 0.002  # m: the ball rests this close to the hand (the scene lifts it by 1 mm)
 SCENES = ("ours", "ours_arm", "ours_calibrated", "official", "official_arm")
-# a palm as a calibration from tracked-ball logs placed it (docs/calibration.md): higher and tilted
-CALIBRATED = HandParams(palm_tilt_deg=21.6, palm_z_offset=0.0147, knuckle_x_offset=0.0157, knuckle_z_offset=-0.0026)
+# a palm as a calibration from tracked-ball logs may place it (docs/calibration.md): higher, tilted, rolled
+CALIBRATED = HandParams(
+    palm_tilt_deg=21.6, palm_roll_deg=-6.0, palm_z_offset=0.0147, knuckle_x_offset=0.0157, knuckle_z_offset=-0.0026
+)
 
 
 @pytest.fixture(scope="module", params=SCENES)

@@ -154,14 +154,23 @@ def _thumb_xml(p: HandParams) -> str:
     )
 
 
+def _palm_turn(p: HandParams) -> np.ndarray:
+    """The palm's orientation in the hand frame: palm_tilt_deg about y after palm_roll_deg about x."""
+    tilt, roll = np.empty(4), np.empty(4)
+    mujoco.mju_axisAngle2Quat(tilt, np.array([0.0, 1.0, 0.0]), math.radians(p.palm_tilt_deg))
+    mujoco.mju_axisAngle2Quat(roll, np.array([1.0, 0.0, 0.0]), math.radians(p.palm_roll_deg))
+    quat = np.empty(4)
+    mujoco.mju_mulQuat(quat, tilt, roll)
+    return quat
+
+
 def _palm_pose(p: HandParams) -> str:
-    """The palm box's pos (and quat, when tilted) attributes: its top surface through
-    (palm_center_x, 0, palm_z_offset), turned by palm_tilt_deg about y there."""
+    """The palm box's pos (and quat, when turned) attributes: its top surface through
+    (palm_center_x, 0, palm_z_offset), turned there by palm_tilt_deg about y and palm_roll_deg about x."""
     palm_cx = p.palm_start_x + p.palm_length / 2
-    if not (p.palm_tilt_deg or p.palm_z_offset):  # the drawing's flat palm, written as it always was
+    if not (p.palm_tilt_deg or p.palm_roll_deg or p.palm_z_offset):  # the drawing's flat palm, as it always was
         return f'pos="{_fmt(palm_cx, 0, -p.palm_thickness / 2)}"'
-    half = math.radians(p.palm_tilt_deg) / 2
-    quat = np.array([math.cos(half), 0.0, math.sin(half), 0.0])
+    quat = _palm_turn(p)
     rotation = np.empty(9)
     mujoco.mju_quat2Mat(rotation, quat)
     pivot = np.array([p.palm_center_x, 0.0, p.palm_z_offset])
@@ -229,9 +238,11 @@ def hand_xml(p: HandParams | None = None) -> str:
 
 def resting_center(p: HandParams, ball_radius: float) -> np.ndarray:
     """Where a ball of `ball_radius` lowered onto the palm over palm_center_x rests: its centre less
-    the radius in z, hand frame. The drawing's flat palm gives (palm_center_x, 0, 0); a tilted palm
-    surface through (palm_center_x, 0, palm_z_offset) holds the centre r / cos(tilt) above it."""
-    lift = ball_radius / math.cos(math.radians(p.palm_tilt_deg)) - ball_radius
+    the radius in z, hand frame. The drawing's flat palm gives (palm_center_x, 0, 0); a turned palm
+    surface through (palm_center_x, 0, palm_z_offset) holds the centre r / n_z above it, n_z the z
+    of its normal, cos(tilt) cos(roll)."""
+    normal_z = math.cos(math.radians(p.palm_tilt_deg)) * math.cos(math.radians(p.palm_roll_deg))
+    lift = ball_radius / normal_z - ball_radius
     return np.array([p.palm_center_x, 0.0, p.palm_z_offset + lift])
 
 
