@@ -123,6 +123,28 @@ def test_the_shadow_is_stepped_with_the_commands_sent(scene):
     assert scene.sensor(estimate.sensordata, "hand_qpos")[3] > task.initial_ctrl()[3] + 0.2
 
 
+def test_a_ball_put_back_leaves_the_shadows_hand_where_its_commands_took_it(scene):
+    """After a drop only the ball starts over: the shadow's fingers stay with the plant's."""
+    task, _plant, shadow = _shadowed(scene)
+    command = task.initial_ctrl().copy()
+    command[3] += 0.4
+    shadow.apply(command)
+    moved = scene.sensor(shadow.estimate(Observation(time=0.5)).sensordata, "hand_qpos")
+    shadow.restart_ball(0.5)
+    estimate = shadow.estimate(Observation(time=0.5))
+    np.testing.assert_allclose(scene.sensor(estimate.sensordata, "hand_qpos"), moved)
+
+
+def test_a_ball_put_back_rests_on_the_shadows_palm(scene):
+    task, _plant, shadow = _shadowed(scene)
+    shadow.apply(task.initial_ctrl())
+    shadow.estimate(Observation(time=0.5))
+    shadow.data.qpos[scene.ball_qpos.start + 1] += 0.05  # the shadow's ball rolled off toward the pinky
+    shadow.restart_ball(0.5)
+    estimate = shadow.estimate(Observation(time=0.5))
+    np.testing.assert_allclose(scene.sensor(estimate.sensordata, "ball_world_pos"), scene.ball_rest_pos, atol=1e-9)
+
+
 def test_the_plant_captures_markers_at_its_rate(scene):
     _task, plant, _ = _shadowed(scene)
     plant.observe()  # the frame taken at the reset

@@ -31,6 +31,11 @@ class Estimator(ABC):
     def reset(self, time: float) -> None:
         """Start over at plant time `time` (a new episode, the plant re-posed, the ball put back)."""
 
+    def restart_ball(self, time: float) -> None:
+        """The ball was put back on the palm by hand (after a drop): what is known of the ball starts
+        over at plant time `time`; the hand did not move. By default, `reset`."""
+        self.reset(time)
+
     def apply(self, ctrl: np.ndarray) -> None:  # noqa: B027 (optional hook)
         """The command just sent to the plant (an estimator that simulates alongside uses it)."""
 

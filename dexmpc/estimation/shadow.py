@@ -87,6 +87,18 @@ class ShadowEstimator(Estimator):
             self.ekf.reset(self.initial_ctrl[: len(self.ekf.angles)])
             self._ekf_time = time
 
+    def restart_ball(self, time: float) -> None:
+        """A dropped ball put back on the palm: a new track and the shadow's ball at rest on its
+        resting point, the shadow's hand where its commands have taken it. A drop moves only the
+        ball; re-posing the shadow's hand at rest would leave it apart from the plant's fingers for
+        as long as they take to reach their command again, just when the ball is put back."""
+        self._step_to(time)
+        self.resets += 1
+        self.tracker = self._new_tracker()
+        self.scene.place_ball(self.data)
+        mujoco.mj_forward(self.model, self.data)
+        self._fixed_quat = self.data.qpos[self.scene.ball_qpos][3:].copy()
+
     def apply(self, ctrl: np.ndarray) -> None:
         self.data.ctrl[:] = ctrl
 

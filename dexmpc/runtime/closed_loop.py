@@ -173,7 +173,7 @@ class ClosedLoop:
         the control loop's thread (a step callback), never while the plant is stepping."""
         self.plant.replace_ball()
         self._restart_log()
-        self.estimator.reset(self.plant.time)
+        self.estimator.restart_ball(self.plant.time)
 
     def _restart_log(self) -> None:
         if self.recorder is not None:
