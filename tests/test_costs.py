@@ -435,12 +435,15 @@ def test_example_weight_files_set_every_term_they_name(path):
         np.testing.assert_allclose(np.atleast_1d(got), np.atleast_1d(value), err_msg=f"{path.name}: {term}")
 
 
-@pytest.mark.parametrize("axis, orientation", [("-y", 50.0), ("+y", 30.0)])
-def test_the_twin_rolling_examples_plan_with_mppi_and_their_own_orientation_weight(scene, axis, orientation):
+TWIN_ORIENTATION = {"-y": 50.0, "+y": 30.0, "+z": 38.0}  # the examples' Orientation weights
+
+
+@pytest.mark.parametrize("axis, name", [("-y", "mppi"), ("+y", "mppi"), ("+z", "ps")])
+def test_the_twin_rolling_examples_plan_with_their_planner_and_orientation_weight(scene, axis, name):
     from dexmpc.runtime.episode import file_planner
     from dexmpc.tasks.rolling import RollingTask
 
     path = Path(__file__).resolve().parent.parent / "examples" / "twin" / f"rolling_{axis}.toml"
     cost, planner = RollingTask.defaults_for(axis=axis)
     loaded = (file_planner(path, planner, scene.model).name, load_cost_config(path, cost).weights.orientation)
-    assert loaded == ("mppi", orientation)
+    assert loaded == (name, TWIN_ORIENTATION[axis])
