@@ -443,7 +443,7 @@ def test_the_twin_rolling_examples_plan_with_their_planner_and_orientation_weigh
     from dexmpc.runtime.episode import file_planner
     from dexmpc.tasks.rolling import RollingTask
 
-    path = Path(__file__).resolve().parent.parent / "examples" / "twin" / f"rolling_{axis}.toml"
+    path = EXAMPLES.parent / "twin" / f"rolling_{axis}.toml"
     cost, planner = RollingTask.defaults_for(axis=axis)
     loaded = (file_planner(path, planner, scene.model).name, load_cost_config(path, cost).weights.orientation)
     assert loaded == (name, TWIN_ORIENTATION[axis])

@@ -29,7 +29,7 @@ class Estimator(ABC):
 
     @abstractmethod
     def reset(self, time: float) -> None:
-        """Start over at plant time `time` (a new episode, the plant re-posed, the ball put back)."""
+        """Start over at plant time `time` (a new episode, the plant re-posed; a ball put back: `restart_ball`)."""
 
     def restart_ball(self, time: float) -> None:
         """The ball was put back on the palm by hand (after a drop): what is known of the ball starts

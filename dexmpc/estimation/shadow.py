@@ -76,13 +76,10 @@ class ShadowEstimator(Estimator):
 
     def reset(self, time: float) -> None:
         """The shadow at rest in the hand's initial pose, the ball on its resting point; a new track."""
-        self.resets += 1
-        self.tracker = self._new_tracker()
         self.scene.reset(self.data)
         self.scene.set_hand_pose(self.data, self.initial_ctrl)
         self.data.time = time
-        mujoco.mj_forward(self.model, self.data)
-        self._fixed_quat = self.data.qpos[self.scene.ball_qpos][3:].copy()
+        self._new_track()
         if self.ekf is not None:
             self.ekf.reset(self.initial_ctrl[: len(self.ekf.angles)])
             self._ekf_time = time
@@ -93,9 +90,13 @@ class ShadowEstimator(Estimator):
         ball; re-posing the shadow's hand at rest would leave it apart from the plant's fingers for
         as long as they take to reach their command again, just when the ball is put back."""
         self._step_to(time)
+        self.scene.place_ball(self.data)
+        self._new_track()
+
+    def _new_track(self) -> None:
+        """A new track for the ball just placed in the shadow, its orientation the one held fixed."""
         self.resets += 1
         self.tracker = self._new_tracker()
-        self.scene.place_ball(self.data)
         mujoco.mj_forward(self.model, self.data)
         self._fixed_quat = self.data.qpos[self.scene.ball_qpos][3:].copy()
 

@@ -157,7 +157,7 @@ class ClosedLoop:
 
     def _observe(self) -> Observation:
         """This control step's observation; a dropped ball (on the plant's true sensors) is put
-        back first, where the task handles drops, and the estimate starts over."""
+        back first, where the task handles drops, and the ball's estimate starts over."""
         obs = self.plant.observe()
         drop = None
         if self.task.handles_drops and obs.sensordata is not None:
@@ -169,7 +169,7 @@ class ClosedLoop:
         return obs
 
     def replace_ball(self) -> None:
-        """The ball put back on the palm (as after a drop); the estimate starts over. Call it from
+        """The ball put back on the palm (as after a drop); the ball's estimate starts over. Call it from
         the control loop's thread (a step callback), never while the plant is stepping."""
         self.plant.replace_ball()
         self._restart_log()
