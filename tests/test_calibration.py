@@ -217,6 +217,24 @@ def test_a_refined_calibration_keeps_what_its_start_sets_and_it_does_not_fit(per
     assert load_hand_params(out).hand.palm_tilt_deg == 4.0
 
 
+def test_a_small_first_step_keeps_the_first_trials_near_the_start(perturbed_log, tmp_path):
+    import optuna
+
+    from dexmpc.calibration.fit import STUDY_NAME
+
+    start, study = _start_file(tmp_path, friction=0.6), tmp_path / "study.db"
+    args = ("--start", str(start), "--study", str(study), "--trials", "4", "--step", "0.01")
+    assert _calibrate(perturbed_log, tmp_path / "params.toml", *args) == 0
+    trials = optuna.load_study(study_name=STUDY_NAME, storage=f"sqlite:///{study}").trials
+    assert all(abs(t.params["friction"] / 0.6 - 1.0) < 0.1 for t in trials)
+
+
+@pytest.mark.parametrize("step", ["0", "1.5"])
+def test_a_first_step_outside_zero_to_one_is_one_line(perturbed_log, tmp_path, capsys, step):
+    assert _calibrate(perturbed_log, tmp_path / "params.toml", "--step", step) == 2
+    assert "--step" in one_error_line(capsys.readouterr().err)
+
+
 def test_a_start_outside_the_bounds_is_one_line_and_overwrites_nothing(perturbed_log, tmp_path, capsys):
     start, out = _start_file(tmp_path, friction=5.0), tmp_path / "params.toml"
     out.write_text("kept")

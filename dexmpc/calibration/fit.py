@@ -251,6 +251,9 @@ class FitSettings:
     storage: str | None = None  # an Optuna storage URL (None: in memory)
     seed: int = 0
     fingerprint: dict | None = None  # what the study was started for (logs, window, parameters)
+    # CMA-ES's first step as a fraction of each parameter's range; None: Optuna's 1/6. A refinement
+    # (--start near the answer) wants less, or the first generations only search far from it.
+    step: float | None = None
 
 
 @dataclass(frozen=True)
@@ -280,9 +283,11 @@ def fit(problem: Problem, settings: FitSettings, on_trial: Callable[[int, float]
         from dexmpc.tuning.search import _make_storage
 
         storage = _make_storage(optuna, settings.storage)
-    with warnings.catch_warnings():  # x0 is deprecated in Optuna 5 but still starts CMA-ES at the model
+    with warnings.catch_warnings():  # x0, sigma0 are deprecated in Optuna 5 but still set CMA-ES's start
         warnings.simplefilter("ignore")
-        sampler = optuna.samplers.CmaEsSampler(x0=defaults, seed=settings.seed, warn_independent_sampling=False)
+        sampler = optuna.samplers.CmaEsSampler(
+            x0=defaults, sigma0=settings.step, seed=settings.seed, warn_independent_sampling=False
+        )
         study = optuna.create_study(
             study_name=STUDY_NAME, storage=storage, sampler=sampler, direction="minimize", load_if_exists=True
         )

@@ -2,7 +2,7 @@
 
     dexmpc calibrate LOG... --out params.toml [--holdout LOG...] [--window 0.25] [--trials N]
                      [--workers W] [--study FILE.db] [--plot PNG] [--params NAME,...]
-                     [--parameters FILE] [--stride N] [--seed S] [--start PARAMS.toml]
+                     [--parameters FILE] [--stride N] [--seed S] [--start PARAMS.toml] [--step F]
 
 Running the same command again with the same --study resumes the fit.
 """
@@ -80,6 +80,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         help="refine an earlier calibration: the fit starts at its values (the 'before'), and what it sets "
         "that is not fitted stays as it is (default: our drawing's model)",
     )
+    cal.add_argument(
+        "--step",
+        type=interval(gt=0.0, le=1.0, what="fraction of a parameter's range"),
+        help="CMA-ES's first step, a fraction of each parameter's range (default: 1/6); smaller refines "
+        "a --start near the answer",
+    )
     cal.set_defaults(func=run)
     return cal
 
@@ -106,6 +112,8 @@ def run(args: argparse.Namespace) -> int:
         "stride": args.stride,
         "params": {p.name: [p.low, p.high, p.log] for p in params},
     }
+    if args.step is not None:  # another first step is another search (absent: studies made before it)
+        fingerprint["step"] = args.step
     if start is not None:  # a study resumed with another start is another fit
         hand, physics = overrides(params, before, start)
         fingerprint["start"] = {
@@ -113,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
             "physics": physics,
         }
     storage = f"sqlite:///{Path(args.study).expanduser().resolve()}" if args.study else None
-    settings = FitSettings(params, args.trials, args.workers, storage, args.seed, fingerprint)
+    settings = FitSettings(params, args.trials, args.workers, storage, args.seed, fingerprint, args.step)
     print(
         f"{PROG}: calibrating {', '.join(p.name for p in params)} on {fit_problem.window_count} windows "
         f"of {args.window:g} s from {len(logs)} log(s), {args.trials} trials",
@@ -137,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
         "logs": [str(p) for p in args.logs],
         "holdout": [str(p) for p in args.holdout],
         **({"start": str(args.start)} if args.start else {}),
+        **({"step": args.step} if args.step is not None else {}),
         **{k: round(v, 4) for k, v in report.items() if v is not None},
     }
     write_hand_params(args.out, hand, physics, fit_table)
