@@ -34,13 +34,19 @@ def _controls(scene, k=3, t=6, seed=0):
     return rng.uniform(scene.ctrl_low, scene.ctrl_high, size=(k, t, scene.nu))
 
 
-def _palm_surface_x_end(model):
-    """World-free: the palm box's top face centre at its finger end, in the hand body's frame."""
+def _palm_surface_point(model, x_side: float = 1.0, y_side: float = 0.0):
+    """World-free: a point of the palm box's top face (x_side, y_side: -1..1 of its half sizes), in
+    the hand body's frame."""
     palm = model.geom("palm").id
     rotation = np.empty(9)
     mujoco.mju_quat2Mat(rotation, model.geom_quat[palm])
     half = model.geom_size[palm]
-    return model.geom_pos[palm] + rotation.reshape(3, 3) @ np.array([half[0], 0.0, half[2]])
+    return model.geom_pos[palm] + rotation.reshape(3, 3) @ np.array([x_side * half[0], y_side * half[1], half[2]])
+
+
+def _palm_surface_x_end(model):
+    """The palm's top face centre at its finger end."""
+    return _palm_surface_point(model, 1.0, 0.0)
 
 
 # --- variations -----------------------------------------------------------------------------------
@@ -73,6 +79,13 @@ def test_a_positive_palm_tilt_lowers_the_palms_finger_end(scene):
     vary_model(model, {"palm_tilt_deg": 20.0})
     before, after = _palm_surface_x_end(scene.model), _palm_surface_x_end(model)
     assert after[2] < before[2] - 0.005
+
+
+def test_a_positive_palm_roll_raises_the_palms_pinky_side(scene):
+    model = copy.copy(scene.model)
+    vary_model(model, {"palm_roll_deg": 5.0})
+    before, after = _palm_surface_point(scene.model, 0.0, 1.0), _palm_surface_point(model, 0.0, 1.0)
+    assert after[2] > before[2] + 0.002  # the +y (pinky) edge, 38 mm out: sin(5 deg) x 38 mm = 3.3 mm
 
 
 def test_a_palm_tilt_keeps_the_surface_point_under_the_balls_target(scene):

@@ -42,6 +42,10 @@ PARAMETERS: dict[str, Parameter] = {
         "offset", "the palm surface turned about the hand's y axis under the ball's target; + lowers its finger end",
         (-45.0, 45.0),
     ),
+    "palm_roll_deg": Parameter(
+        "offset", "the palm surface turned about the hand's x axis under the ball's target; + raises its pinky side",
+        (-45.0, 45.0),
+    ),
     "palm_height_mm": Parameter("offset", "the palm surface moved along the palm normal", (-20.0, 20.0)),
     "knuckle_height_mm": Parameter(
         "offset", "the knuckle strip and the four fingers' bases moved along the palm normal", (-40.0, 40.0)
@@ -148,6 +152,19 @@ def _palm(model: mujoco.MjModel, base: mujoco.MjModel) -> tuple[int, np.ndarray]
     return palm, centre
 
 
+def _turn_palm(model: mujoco.MjModel, base: mujoco.MjModel, axis: np.ndarray, degrees: float) -> None:
+    """The palm geom turned about `axis` (its body's frame) through the surface point under the target."""
+    palm, centre = _palm(model, base)
+    turn = np.empty(4)
+    mujoco.mju_axisAngle2Quat(turn, axis, math.radians(degrees))
+    rotation = np.empty(9)
+    mujoco.mju_quat2Mat(rotation, turn)
+    model.geom_pos[palm] = centre + rotation.reshape(3, 3) @ (model.geom_pos[palm] - centre)
+    quat = np.empty(4)
+    mujoco.mju_mulQuat(quat, turn, model.geom_quat[palm].copy())
+    model.geom_quat[palm] = quat
+
+
 def _knuckles(model: mujoco.MjModel) -> tuple[int, np.ndarray]:
     """The knuckle strip geom and the four long fingers' base bodies (children of the palm's body)."""
     palm, _ = _palm(model, model)
@@ -202,16 +219,8 @@ def vary_model(model: mujoco.MjModel, values: Mapping[str, float], base: mujoco.
             model.dof_armature[hand_dofs] *= value
         elif name == "frictionloss":
             model.dof_frictionloss[hand_dofs] *= value
-        elif name == "palm_tilt_deg" and value != 0.0:
-            palm, centre = _palm(model, base)
-            turn = np.empty(4)
-            mujoco.mju_axisAngle2Quat(turn, np.array([0.0, 1.0, 0.0]), math.radians(value))
-            rotation = np.empty(9)
-            mujoco.mju_quat2Mat(rotation, turn)
-            model.geom_pos[palm] = centre + rotation.reshape(3, 3) @ (model.geom_pos[palm] - centre)
-            quat = np.empty(4)
-            mujoco.mju_mulQuat(quat, turn, model.geom_quat[palm].copy())
-            model.geom_quat[palm] = quat
+        elif name in ("palm_tilt_deg", "palm_roll_deg") and value != 0.0:
+            _turn_palm(model, base, np.array([0.0, 1.0, 0.0] if name == "palm_tilt_deg" else [1.0, 0.0, 0.0]), value)
         elif name == "palm_height_mm" and value != 0.0:
             palm, _ = _palm(model, base)
             model.geom_pos[palm, 2] += 1e-3 * value
