@@ -287,8 +287,9 @@ def test_the_plot_is_written(perturbed_log, tmp_path):
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_the_shipped_twin_calibration_is_a_hand_parameter_file_with_a_sloped_palm(repo_root):
+@pytest.mark.parametrize("name", ["hand.toml", "hand_+x.toml", "hand_-x.toml"])
+def test_the_shipped_twin_calibrations_are_hand_parameter_files_with_a_sloped_palm(repo_root, name):
     from dexmpc.calibration.params import load_hand_params
 
-    calibration = load_hand_params(repo_root / "examples" / "twin" / "hand.toml")
+    calibration = load_hand_params(repo_root / "examples" / "twin" / name)
     assert calibration.hand.palm_tilt_deg > 20.0

@@ -435,10 +435,12 @@ def test_example_weight_files_set_every_term_they_name(path):
         np.testing.assert_allclose(np.atleast_1d(got), np.atleast_1d(value), err_msg=f"{path.name}: {term}")
 
 
-TWIN_ORIENTATION = {"-y": 50.0, "+y": 30.0, "+z": 38.0}  # the examples' Orientation weights
+TWIN_ORIENTATION = {"+x": 50.0, "-x": 80.0, "-y": 50.0, "+y": 30.0, "+z": 38.0}  # the examples' Orientation weights
 
 
-@pytest.mark.parametrize("axis, name", [("-y", "mppi"), ("+y", "mppi"), ("+z", "ps")])
+@pytest.mark.parametrize(
+    "axis, name", [("+x", "mppi"), ("-x", "mppi"), ("-y", "mppi"), ("+y", "mppi"), ("+z", "ps")]
+)
 def test_the_twin_rolling_examples_plan_with_their_planner_and_orientation_weight(scene, axis, name):
     from dexmpc.runtime.episode import file_planner
     from dexmpc.tasks.rolling import RollingTask
