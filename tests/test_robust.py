@@ -34,7 +34,7 @@ def _controls(scene, k=3, t=6, seed=0):
     return rng.uniform(scene.ctrl_low, scene.ctrl_high, size=(k, t, scene.nu))
 
 
-def _palm_surface_point(model, x_side: float = 1.0, y_side: float = 0.0):
+def _palm_surface_point(model, x_side: float, y_side: float):
     """World-free: a point of the palm box's top face (x_side, y_side: -1..1 of its half sizes), in
     the hand body's frame."""
     palm = model.geom("palm").id
@@ -42,11 +42,6 @@ def _palm_surface_point(model, x_side: float = 1.0, y_side: float = 0.0):
     mujoco.mju_quat2Mat(rotation, model.geom_quat[palm])
     half = model.geom_size[palm]
     return model.geom_pos[palm] + rotation.reshape(3, 3) @ np.array([x_side * half[0], y_side * half[1], half[2]])
-
-
-def _palm_surface_x_end(model):
-    """The palm's top face centre at its finger end."""
-    return _palm_surface_point(model, 1.0, 0.0)
 
 
 # --- variations -----------------------------------------------------------------------------------
@@ -77,7 +72,7 @@ def test_a_ball_radius_factor_scales_the_balls_collision_size(scene):
 def test_a_positive_palm_tilt_lowers_the_palms_finger_end(scene):
     model = copy.copy(scene.model)
     vary_model(model, {"palm_tilt_deg": 20.0})
-    before, after = _palm_surface_x_end(scene.model), _palm_surface_x_end(model)
+    before, after = _palm_surface_point(scene.model, 1.0, 0.0), _palm_surface_point(model, 1.0, 0.0)
     assert after[2] < before[2] - 0.005
 
 

@@ -61,8 +61,8 @@ class HandParams:
     # + sloping down toward the fingers; it and the knuckle strip move by their offsets, the finger
     # bases with the knuckles and the thumb base by its own. The ball's target moves onto the palm
     # (p0_hand.resting_center); the hand frame, and the point logs measure the ball from, stay.
-    # palm_roll_deg turns it about the hand's x axis through the same point, + raising its pinky
-    # side (+y), after the tilt.
+    # palm_roll_deg turns it about its own x axis (the hand's, tilted with the palm) through the
+    # same point, + raising its pinky side (+y).
     palm_tilt_deg: float = 0.0
     palm_roll_deg: float = 0.0
     palm_z_offset: float = 0.0

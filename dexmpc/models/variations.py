@@ -152,6 +152,9 @@ def _palm(model: mujoco.MjModel, base: mujoco.MjModel) -> tuple[int, np.ndarray]
     return palm, centre
 
 
+_PALM_TURN_AXES = {"palm_tilt_deg": np.array([0.0, 1.0, 0.0]), "palm_roll_deg": np.array([1.0, 0.0, 0.0])}
+
+
 def _turn_palm(model: mujoco.MjModel, base: mujoco.MjModel, axis: np.ndarray, degrees: float) -> None:
     """The palm geom turned about `axis` (its body's frame) through the surface point under the target."""
     palm, centre = _palm(model, base)
@@ -219,8 +222,8 @@ def vary_model(model: mujoco.MjModel, values: Mapping[str, float], base: mujoco.
             model.dof_armature[hand_dofs] *= value
         elif name == "frictionloss":
             model.dof_frictionloss[hand_dofs] *= value
-        elif name in ("palm_tilt_deg", "palm_roll_deg") and value != 0.0:
-            _turn_palm(model, base, np.array([0.0, 1.0, 0.0] if name == "palm_tilt_deg" else [1.0, 0.0, 0.0]), value)
+        elif name in _PALM_TURN_AXES and value != 0.0:
+            _turn_palm(model, base, _PALM_TURN_AXES[name], value)
         elif name == "palm_height_mm" and value != 0.0:
             palm, _ = _palm(model, base)
             model.geom_pos[palm, 2] += 1e-3 * value
