@@ -104,12 +104,15 @@ def test_a_palm_roll_raises_the_palms_pinky_side():
     assert rotation.reshape(3, 3)[:, 2] == pytest.approx([0.0, -np.sin(np.radians(10.0)), np.cos(np.radians(10.0))])
 
 
-def test_a_knuckle_offset_moves_the_finger_bases():
+@pytest.mark.parametrize(
+    "field, expected", [("knuckle_x_offset", [0.01, 0.0, 0.0]), ("knuckle_y_offset", [0.0, 0.01, 0.0])]
+)
+def test_a_knuckle_offset_moves_the_finger_bases(field, expected):
     def base(params):
         return build_scene(SceneOptions(hand_params=params)).model.body("index_base").pos.copy()
 
-    moved = base(replace(HandParams(), knuckle_x_offset=0.01)) - base(HandParams())
-    assert np.allclose(moved, [0.01, 0.0, 0.0])
+    moved = base(replace(HandParams(), **{field: 0.01})) - base(HandParams())
+    assert np.allclose(moved, expected)
 
 
 @pytest.fixture(scope="module")

@@ -105,8 +105,9 @@ def _finger_xml(f: FingerParams, p: HandParams) -> str:
     mujoco.mju_mat2Quat(quat, frame.flatten())
     # the MCP joint centre sits at (base_x, base_y); its first hinge half a spacing back
     start = np.array([f.base_x, f.base_y, -p.link_radii[0]]) - frame[:, 0] * s_mcp / 2
-    if p.knuckle_x_offset or p.knuckle_z_offset:  # the finger bases sit on the knuckle strip
-        start = start + np.array([p.knuckle_x_offset, 0.0, p.knuckle_z_offset])
+    knuckle_offset = np.array([p.knuckle_x_offset, p.knuckle_y_offset, p.knuckle_z_offset])
+    if knuckle_offset.any():  # the finger bases sit on the knuckle strip
+        start = start + knuckle_offset
     chain = _rolling_chain(f.name, f.lengths, f.masses, p.link_radii, (1.0, 0.0, 0.0), FLEX_AXIS, p, True)
     return f'<body name="{f.name}_base" pos="{_fmt(*start)}" quat="{_fmt(*quat)}">{chain}</body>'
 
@@ -224,7 +225,7 @@ def hand_xml(p: HandParams | None = None) -> str:
       <geom name="palm" type="box" size="{_fmt(p.palm_length / 2, p.palm_width / 2, p.palm_thickness / 2)}"
             {_palm_pose(p)} mass="0.14" {HAND_CONTACT} rgba="0.3 0.3 0.32 1"/>
       <geom name="knuckles" type="box" size="{_fmt(p.knuckle_length / 2, p.palm_width / 2, p.palm_thickness / 2)}"
-            pos="{_fmt(knuckle_cx, 0, knuckle_z)}" mass="0.01" {HAND_CONTACT} rgba="0.3 0.3 0.32 1"/>
+            pos="{_fmt(knuckle_cx, p.knuckle_y_offset, knuckle_z)}" mass="0.01" {HAND_CONTACT} rgba="0.3 0.3 0.32 1"/>
       <geom name="base" type="box" size="{base_size}"
             pos="{_fmt(base_c[0], base_c[1], base_c[2])}" mass="1.0" {HAND_CONTACT} rgba="0.15 0.15 0.17 1"/>
       {_thumb_xml(p)}

@@ -67,6 +67,7 @@ class HandParams:
     palm_roll_deg: float = 0.0
     palm_z_offset: float = 0.0
     knuckle_x_offset: float = 0.0
+    knuckle_y_offset: float = 0.0  # across the palm (+ toward the pinky): where the fingers push
     knuckle_z_offset: float = 0.0
     thumb_base_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
     # the wrist base (motor housing) behind the palm stands this high above the palm surface
