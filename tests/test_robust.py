@@ -109,6 +109,14 @@ def test_a_knuckle_height_offset_moves_the_four_finger_bases_with_the_strip(scen
     np.testing.assert_allclose(moved, -0.010)
 
 
+def test_a_lateral_knuckle_offset_moves_the_four_finger_bases_with_the_strip_toward_the_pinky(scene):
+    model = copy.copy(scene.model)
+    vary_model(model, {"knuckle_lateral_mm": 6.0})
+    moved = [model.body(f"{f}_base").pos[1] - scene.model.body(f"{f}_base").pos[1] for f in FINGERS]
+    moved.append(model.geom("knuckles").pos[1] - scene.model.geom("knuckles").pos[1])
+    np.testing.assert_allclose(moved, 0.006)
+
+
 def test_a_knuckle_offset_leaves_the_thumb_in_place(scene):
     model = copy.copy(scene.model)
     vary_model(model, {"knuckle_offset_mm": 8.0})

@@ -53,9 +53,15 @@ PARAMETERS: dict[str, Parameter] = {
     "knuckle_offset_mm": Parameter(
         "offset", "the knuckle strip and the four fingers' bases moved toward the fingertips (+x)", (-40.0, 40.0)
     ),
+    "knuckle_lateral_mm": Parameter(
+        "offset", "the knuckle strip and the four fingers' bases moved across the palm, toward the pinky (+y)",
+        (-20.0, 20.0),
+    ),
     "thumb_height_mm": Parameter("offset", "the thumb's base moved along the palm normal", (-20.0, 20.0)),
     "delay_steps": Parameter("steps", "commands reach the actuators this many physics steps late", (0, 5)),
 }
+# the hand-frame axis each knuckle offset moves the strip and the finger bases along
+_KNUCKLE_AXES = {"knuckle_offset_mm": 0, "knuckle_lateral_mm": 1, "knuckle_height_mm": 2}
 MODEL_PARAMETERS = tuple(name for name, p in PARAMETERS.items() if p.kind != "steps")
 
 # the arrays any parameter writes: restored from the base model before a variant is applied
@@ -227,9 +233,9 @@ def vary_model(model: mujoco.MjModel, values: Mapping[str, float], base: mujoco.
         elif name == "palm_height_mm" and value != 0.0:
             palm, _ = _palm(model, base)
             model.geom_pos[palm, 2] += 1e-3 * value
-        elif name in ("knuckle_height_mm", "knuckle_offset_mm") and value != 0.0:
+        elif name in _KNUCKLE_AXES and value != 0.0:
             strip, bases = _knuckles(model)
-            axis = 2 if name == "knuckle_height_mm" else 0
+            axis = _KNUCKLE_AXES[name]
             model.geom_pos[strip, axis] += 1e-3 * value
             model.body_pos[bases, axis] += 1e-3 * value
         elif name == "thumb_height_mm" and value != 0.0:
