@@ -435,7 +435,7 @@ def test_example_weight_files_set_every_term_they_name(path):
         np.testing.assert_allclose(np.atleast_1d(got), np.atleast_1d(value), err_msg=f"{path.name}: {term}")
 
 
-TWIN_ORIENTATION = {"+x": 50.0, "-x": 80.0, "-y": 50.0, "+y": 30.0, "+z": 38.0}  # the examples' Orientation weights
+TWIN_ORIENTATION = {"+x": 35.0, "-x": 35.0, "-y": 50.0, "+y": 30.0, "+z": 38.0}  # the examples' Orientation weights
 
 
 @pytest.mark.parametrize(
