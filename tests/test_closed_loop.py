@@ -8,7 +8,7 @@ import pytest
 
 from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.planners.registry import planner_config
-from dexmpc.runtime.closed_loop import ClosedLoop
+from dexmpc.runtime.closed_loop import ClosedLoop, first_send_after
 from dexmpc.tasks.base import HOLD_POSE, TaskError
 from dexmpc.tasks.rolling import RollingTask, parse_axis
 
@@ -206,17 +206,25 @@ def test_the_planner_predicts_the_state_ahead_by_whole_steps(scene):
         loop.close()
 
 
-def test_the_auto_lookahead_is_the_median_time_plans_took_to_be_ready(scene):
+def test_the_auto_lookahead_predicts_to_when_the_plan_will_be_used(scene):
     task = RollingTask(scene)
     loop = ClosedLoop(task, task.planner_defaults, seed=0, nthread=1, lookahead="auto")
     try:
         loop.reset()
         estimate = loop.estimator.estimate(loop.plant.observe())
-        _, time = loop._predicted(estimate, [0.02, 0.06, 0.04])
+        _, time = loop._predicted(estimate, estimate.time + 0.04)
         dt = scene.model.opt.timestep
         assert time == pytest.approx(estimate.time + round(0.04 / dt) * dt)
     finally:
         loop.close()
+
+
+def test_a_plan_ready_before_the_next_send_acts_from_that_send():
+    assert first_send_after(10.02, (10.0, 3.0), 1 / 30) == pytest.approx(3.0 + 1 / 30)
+
+
+def test_a_plan_ready_after_the_next_send_acts_from_the_one_after():
+    assert first_send_after(10.04, (10.0, 3.0), 1 / 30) == pytest.approx(3.0 + 2 / 30)
 
 
 @pytest.mark.parametrize("value", [-0.1, 0.6, "soon", True, float("nan")])

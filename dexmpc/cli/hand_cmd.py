@@ -128,8 +128,8 @@ def _add_loop_arguments(parser: argparse.ArgumentParser) -> None:
         type=lookahead,
         default=DEFAULT_LOOKAHEAD,
         metavar="auto|S",
-        help="plan from the estimate predicted ahead by S seconds with the plan in flight, or auto (by how "
-        f"long plans take to be ready), or 0 (default: {DEFAULT_LOOKAHEAD})",
+        help="plan from the estimate predicted ahead by S seconds with the plan in flight, or auto (to the "
+        f"control period the plan will first act in), or 0 (default: {DEFAULT_LOOKAHEAD})",
     )
     parser.add_argument(
         "--ball-offset",

@@ -178,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=lookahead,
         metavar="auto|S",
         help="real time: plan from the estimate predicted ahead by S seconds with the plan in flight, or "
-        "auto (by how long plans take to be ready), or 0 (off); default: the task's (flipping's: auto), "
+        "auto (to the control period the plan will first act in), or 0 (off); default: the task's (flipping's: auto), "
         "else off",
     )
     run.add_argument(

@@ -268,8 +268,8 @@ class SamplingPlanner(ABC):
 
 
 def check_lookahead(value: object) -> float | str | None:
-    """A real-time lookahead (how far `predict` looks ahead): None (off), "auto" (as long as plans
-    take to be ready) or seconds in [0, MAX_LOOKAHEAD_S]; ValueError in one line otherwise."""
+    """A real-time lookahead (how far `predict` looks ahead): None (off), "auto" (to the control
+    period the plan will first act in) or seconds in [0, MAX_LOOKAHEAD_S]; ValueError in one line otherwise."""
     if value is None or value == "auto":
         return value
     if (

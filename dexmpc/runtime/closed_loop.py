@@ -11,6 +11,7 @@ advances in real time and receives the nominal's action at 30 Hz.
 
 from __future__ import annotations
 
+import math
 import threading
 import time as wallclock
 from collections.abc import Callable
@@ -31,7 +32,7 @@ from dexmpc.tasks.base import EpisodeLog, Task
 __all__ = ["CONTROL_HZ", "MAX_PLANT_DIVERGENCES", "ClosedLoop", "EpisodeResult", "PlantDiverged", "StepCallback"]
 
 CONTROL_HZ = 30.0
-LOOKAHEAD_WINDOW = 30  # plans whose readiness sets the "auto" lookahead
+LOOKAHEAD_WINDOW = 30  # iterations whose wall time sets when the next plan will be ready ("auto")
 
 StepCallback = Callable[[Plant, float], None]  # called with the plant after each control period
 # what may stand between the planner's action and the plant (dexmpc.hardware.watchdog.Watchdog):
@@ -272,15 +273,15 @@ class ClosedLoop:
         metrics = self.episode_metrics(duration)
         return EpisodeResult(metrics, self.log, wall, self.lockstep_iterations, plan_times, self.steps)
 
-    def _predicted(self, estimate: Estimate, readiness: list[float]) -> tuple[np.ndarray, float]:
+    def _predicted(self, estimate: Estimate, use_at: float | None) -> tuple[np.ndarray, float]:
         """The state to plan from and its time: the estimate, or with a lookahead the estimate
-        predicted (by the planner, under its nominal) to when this plan will start to be used."""
+        predicted (by the planner, under its nominal) to when this plan will start to be used;
+        `use_at`: that time on the plant clock, for the "auto" lookahead (None: not known yet)."""
         if self.lookahead is None:
             return estimate.state.copy(), estimate.time
         ahead = self.lookahead
         if ahead == "auto":
-            recent = readiness[-LOOKAHEAD_WINDOW:]
-            ahead = min(float(np.median(recent)), MAX_LOOKAHEAD_S) if recent else 0.0
+            ahead = 0.0 if use_at is None else min(max(use_at - estimate.time, 0.0), MAX_LOOKAHEAD_S)
         return self.planner.predict(estimate.state, estimate.time, ahead)
 
     def run_realtime(
@@ -296,23 +297,35 @@ class ClosedLoop:
         failure: list[BaseException] = []
         first = self._observe()
         initial = self.estimator.estimate(first)
-        # the estimate the newest plan started from, when it was done (plant clock), how many so far
-        shared = {"estimate": initial, "plan": initial, "plan_done": first.time, "iterations": 0}
+        # the estimate the newest plan started from, when it was done (plant clock), how many so far;
+        # the latest send: its wall time and the plant time it acts from
+        shared = {"estimate": initial, "plan": initial, "plan_done": first.time, "iterations": 0, "sent": None}
         plan_times = self.plan_times
         breakdowns: list[dict[str, float]] = [{}]
-        readiness: list[float] = []  # per plan: when it was ready after its estimate's time (s)
+        durations: list[float] = []  # wall seconds from each iteration's start to its plan
+
+        def first_use(started: float, last_send: tuple[float, float] | None) -> float | None:
+            """When a plan started at wall time `started` will act (plant clock): at the first send
+            after it is expected ready, the recent iterations' median wall time later. Per
+            iteration: whether a plan makes the next send or the one after depends on where in the
+            period it starts."""
+            if last_send is None or not durations:
+                return None
+            ready = started + float(np.median(durations[-LOOKAHEAD_WINDOW:]))
+            return first_send_after(ready, last_send, 1.0 / CONTROL_HZ)
 
         def planner_loop() -> None:
             try:
                 while not stop.is_set():
                     with lock:
                         estimate = shared["estimate"]  # immutable: the next estimate replaces it
+                        last_send = shared["sent"]
                     t0 = wallclock.perf_counter()
                     self.task.update_targets(estimate.sensordata.copy(), estimate.time)
-                    state, plan_from = self._predicted(estimate, readiness)
+                    state, plan_from = self._predicted(estimate, first_use(t0, last_send))
                     result = self.planner.iterate(state, plan_from, self.task.objective)
                     done = self.plant.time
-                    readiness.append(done - estimate.time)
+                    durations.append(wallclock.perf_counter() - t0)
                     with lock:
                         shared["plan"] = estimate
                         shared["plan_done"] = done
@@ -338,6 +351,7 @@ class ClosedLoop:
                 with lock:
                     done = shared["iterations"]
                     self._send(obs.time, shared["plan"], done - sent, obs, estimate, shared["plan_done"])
+                    shared["sent"] = (wallclock.perf_counter(), obs.time)
                 sent = done
                 self._record(obs, breakdowns[0])
                 self._advance(t_next)
@@ -365,6 +379,13 @@ class ClosedLoop:
         wall = wallclock.perf_counter() - start
         metrics = self.episode_metrics(duration, realtime=True)
         return EpisodeResult(metrics, self.log, wall, shared["iterations"], plan_times, self.steps)
+
+
+def first_send_after(ready: float, last_send: tuple[float, float], period: float) -> float:
+    """The plant time from which the first send after wall time `ready` acts, the sends `period`
+    apart from `last_send` (its wall time, the plant time it acted from)."""
+    sent_wall, sent_plant = last_send
+    return sent_plant + period * max(1, math.ceil((ready - sent_wall) / period))
 
 
 def _spline_of(config: SamplingConfig) -> tuple[int, int, int]:

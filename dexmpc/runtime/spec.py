@@ -64,8 +64,8 @@ class RunSpec:
       hand-parameter TOML, dexmpc/calibration/params.py; None: the P0 defaults); model "ours" only.
     log_path: write the run log (dexmpc/calibration/log.py, an .npz) there.
     lookahead: real time only: plan from the estimate predicted ahead by this many seconds (the
-      nominal's actions applied on the planner's model), or "auto" (by how long plans have been
-      taking to be ready after their estimate); None: from the estimate itself.
+      nominal's actions applied on the planner's model), or "auto" (to the send the plan will first
+      make, given how long iterations take and when the sends are); None: from the estimate itself.
     ball_offset: with feedback "markers": added to every tracked ball position, in the palm frame,
       metres (x, y, z), or "measure": measured on the plant before the run, with the ball placed on
       its palm (dexmpc/estimation/offset.py); None: positions pass unchanged.
