@@ -302,6 +302,7 @@ class ClosedLoop:
         shared = {"estimate": initial, "plan": initial, "plan_done": first.time, "iterations": 0, "sent": None}
         plan_times = self.plan_times
         breakdowns: list[dict[str, float]] = [{}]
+        period = 1.0 / CONTROL_HZ
         durations: list[float] = []  # wall seconds from each iteration's start to its plan
 
         def first_use(started: float, last_send: tuple[float, float] | None) -> float | None:
@@ -312,7 +313,7 @@ class ClosedLoop:
             if last_send is None or not durations:
                 return None
             ready = started + float(np.median(durations[-LOOKAHEAD_WINDOW:]))
-            return first_send_after(ready, last_send, 1.0 / CONTROL_HZ)
+            return first_send_after(ready, last_send, period)
 
         def planner_loop() -> None:
             try:
@@ -338,7 +339,6 @@ class ClosedLoop:
                 stop.set()
 
         thread = threading.Thread(target=planner_loop, daemon=True)
-        period = 1.0 / CONTROL_HZ
         start = wallclock.perf_counter()
         plant_start = self.plant.time  # a plant on the wall clock (a physical hand) keeps pace itself
         thread.start()
