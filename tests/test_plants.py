@@ -54,6 +54,17 @@ def test_advance_to_reaches_the_control_time(plant):
     assert plant.time >= CONTROL_PERIOD - 1e-9
 
 
+def test_reached_is_where_advance_to_stops(plant):
+    plant.advance_to(CONTROL_PERIOD)  # 0.04 s on the 10-ms grid
+    expected = [plant.reached(k * CONTROL_PERIOD) for k in (2, 3, 4)]
+    landed = []
+    for k in (2, 3, 4):
+        plant.advance_to(k * CONTROL_PERIOD)
+        landed.append(plant.time)
+    off_grid = [k * CONTROL_PERIOD for k in (2, 3, 4)]
+    assert expected == pytest.approx(landed, abs=1e-12) and landed != pytest.approx(off_grid)
+
+
 def test_apply_sets_the_commands_the_plant_runs_with(plant):
     ctrl = np.clip(HOLD_POSE + 0.1, plant.scene.ctrl_low, plant.scene.ctrl_high)
     plant.apply(ctrl)

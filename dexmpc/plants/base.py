@@ -55,6 +55,11 @@ class Plant(ABC):
         """Let the plant run until time `t`. True when it had to be restarted on the way (the
         controller then restarts its plan from the initial commands)."""
 
+    def reached(self, t: float) -> float:
+        """The plant time `advance_to(t)` stops at, so a command sent then acts from it: `t` for a
+        plant on a continuous clock (a physical hand); a simulation stops on its step grid."""
+        return t
+
     @abstractmethod
     def observe(self) -> Observation:
         """The plant now, time-stamped."""

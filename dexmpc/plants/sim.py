@@ -8,6 +8,7 @@ planner's layout by name (SensorMap)."""
 
 from __future__ import annotations
 
+import math
 from typing import Protocol
 
 import mujoco
@@ -137,6 +138,12 @@ class SimPlant(Plant):
                 return True
             self._capture()
         return False
+
+    def reached(self, t: float) -> float:
+        """The first step time at or after `t` (advance_to steps whole timesteps): with a 10-ms
+        step, 30-Hz control times k / 30 s are reached at 0.04, 0.07, 0.10, ... s."""
+        now, dt = self.data.time, self.model.opt.timestep
+        return now + dt * max(0, math.ceil((t - now - 1e-9) / dt))
 
     def _capture(self) -> None:
         """A marker frame of the ball when its capture time has come (the plant's rate)."""

@@ -298,7 +298,7 @@ class ClosedLoop:
         first = self._observe()
         initial = self.estimator.estimate(first)
         # the estimate the newest plan started from, when it was done (plant clock), how many so far;
-        # the latest send: its wall time and the plant time it acts from
+        # the latest send: its wall time and its control time k / CONTROL_HZ
         shared = {"estimate": initial, "plan": initial, "plan_done": first.time, "iterations": 0, "sent": None}
         plan_times = self.plan_times
         breakdowns: list[dict[str, float]] = [{}]
@@ -313,7 +313,8 @@ class ClosedLoop:
             if last_send is None or not durations:
                 return None
             ready = started + float(np.median(durations[-LOOKAHEAD_WINDOW:]))
-            return first_send_after(ready, last_send, period)
+            # where the plant will be when that send is made: a simulation on its step grid
+            return self.plant.reached(first_send_after(ready, last_send, period))
 
         def planner_loop() -> None:
             try:
@@ -351,7 +352,7 @@ class ClosedLoop:
                 with lock:
                     done = shared["iterations"]
                     self._send(obs.time, shared["plan"], done - sent, obs, estimate, shared["plan_done"])
-                    shared["sent"] = (wallclock.perf_counter(), obs.time)
+                    shared["sent"] = (wallclock.perf_counter(), k * period)  # the send's control time
                 sent = done
                 self._record(obs, breakdowns[0])
                 self._advance(t_next)
@@ -382,8 +383,8 @@ class ClosedLoop:
 
 
 def first_send_after(ready: float, last_send: tuple[float, float], period: float) -> float:
-    """The plant time from which the first send after wall time `ready` acts, the sends `period`
-    apart from `last_send` (its wall time, the plant time it acted from)."""
+    """The control time of the first send after wall time `ready`, the sends `period` apart from
+    `last_send` (its wall time, its control time); the plant acts from it where `reached` says."""
     sent_wall, sent_plant = last_send
     return sent_plant + period * max(1, math.ceil((ready - sent_wall) / period))
 
