@@ -13,7 +13,7 @@ import pytest
 from conftest import one_error_line
 
 from dexmpc.cli.main import UsageError, _join_dashed_values, build_parser, main
-from dexmpc.cli.planner_args import PLANNER_FLAGS
+from dexmpc.cli.planner_args import PLANNER_FLAGS, TEXT_FLAGS
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.scene import build_scene
 from dexmpc.planners.registry import field_limits, parameter_field
@@ -282,7 +282,7 @@ def test_planner_flags_override_the_task_defaults(tmp_path):
     }
 
 
-NUMERIC_PLANNER_FLAGS = [(flag, field) for flag, field in PLANNER_FLAGS.items() if flag != "shared_actuators"]
+NUMERIC_PLANNER_FLAGS = [(flag, field) for flag, field in PLANNER_FLAGS.items() if flag not in TEXT_FLAGS]
 
 
 def _parse_planner_flag(flag: str, value: float) -> object:

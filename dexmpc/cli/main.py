@@ -46,6 +46,7 @@ from dexmpc.cli import (
     eval_cmd,
     gui_cmd,
     hand_cmd,
+    library_cmd,
     search_cmd,
 )
 from dexmpc.cli.argtypes import (
@@ -306,6 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate_cmd.add_parser(commands)
     hand_cmd.add_parser(commands)
     gui_cmd.add_parser(commands)
+    library_cmd.add_parser(commands)
     return parser
 
 

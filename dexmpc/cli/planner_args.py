@@ -26,7 +26,10 @@ PLANNER_FLAGS = {
     "elites": "num_elites",
     "std_min": "std_min",
     "smoothing": "smoothing",
+    "library": "library",  # a path: its own flag, below
+    "library_candidates": "library_candidates",
 }
+TEXT_FLAGS = ("shared_actuators", "library")  # actuator names and a path, not numbers: their own flags
 PLANNER_HELP = (
     "sampling planner: ps (Predictive Sampling), mppi or cem (default: the task's, ps); "
     "another than the task's keeps the task's K, T, knots, order, sigma and iterations"
@@ -48,7 +51,7 @@ def add_planner_arguments(
     group = parser.add_argument_group(title)
     group.add_argument("--planner", choices=planner_names(), help=planner_help)
     for flag, field_name in PLANNER_FLAGS.items():
-        if flag == "shared_actuators":  # actuator names, not the field's indices: its own flag, below
+        if flag in TEXT_FLAGS:  # added below
             continue
         field = parameter_field(field_name)
         group.add_argument(_flag(dests[flag]), dest=dests[flag], type=from_field(field), help=field.description)
@@ -58,6 +61,13 @@ def add_planner_arguments(
         metavar="NAMES",
         help="actuators in the shared draw: all, or comma-separated names such as index_mcp,index_pip "
         "(default: the task's; flipping_arm shares the four fingers' only)",
+    )
+    group.add_argument(
+        _flag(dests["library"]),
+        dest=dests["library"],
+        metavar="PATH",
+        help="plan library (.npz from `dexmpc library build`) whose plans for the nearest states are "
+        "the last --library-candidates candidates each iteration (default: the task's, none)",
     )
     parser.set_defaults(**{_FLAG_DESTS: dests})
 

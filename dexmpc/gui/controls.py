@@ -26,8 +26,9 @@ SLIDER_STEPS = 1000  # slider resolution over its range
 UNNAMED_HIGH = 100.0  # a zero weight no space names: [0, 100]; a signed one: [-100, 100]
 SIGNED_TERMS = ("linear_velocity",)  # weights that may be negative (dexmpc.cost.weights)
 # planner fields without a control: lock-step only (the GUI runs in real time), or meaningful only
-# with randomized rollouts, which need their parameter ranges (a weights file's [planner] table)
-NO_PLANNER_CONTROL = ("iterations", "variants", "risk_alpha", "risk_aversion")
+# with randomized rollouts, which need their parameter ranges, or with a plan library, which needs
+# its file (a weights file's [planner] table)
+NO_PLANNER_CONTROL = ("iterations", "variants", "risk_alpha", "risk_aversion", "library_candidates")
 LOG_RATIO = 100.0  # a range whose high / low is at least this gets a log slider
 OPEN_LOW_LOG = 1e-3  # the low end of a log slider for a parameter bounded only by > 0
 

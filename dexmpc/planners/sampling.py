@@ -5,7 +5,8 @@ from the previous nominal), let the algorithm draw K candidate knot sets around 
 (`sample_knots`), clamp them to the control limits, roll all K out for T steps from the current
 state, cost each with the objective it is given (candidates whose rollout diverges, non-finite or
 exploding state, cost +inf), and let the algorithm make the new nominal from the candidates and
-their costs (`update`). The action at a time is the nominal's value there.
+their costs (`update`). The action at a time is the nominal's value there. With a plan library
+(planners/library.py), the last candidates are the library's plans for the nearest states instead.
 
 An algorithm (Predictive Sampling, MPPI, CEM: one file each) supplies only `sample_knots` and
 `update`, plus `reset_params` / `retime_params` if it keeps a distribution beside the nominal;
@@ -20,11 +21,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, ClassVar, Literal
 
+import mujoco
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from dexmpc.models.variations import ModelVariants, check_ranges, parse_ranges
 from dexmpc.planners import spline
+from dexmpc.planners.library import LibraryError, PlanLibrary, load_library, state_key
 from dexmpc.planners.risk import aggregate
 from dexmpc.planners.rollout_backend import RolloutBackend
 
@@ -80,6 +83,15 @@ class SamplingConfig(BaseModel):
     redraw_variants: bool = Field(False, description="draw new variants every planner iteration (else once)")
     nominal_variant: bool = Field(True, description="variant 0 is the planner's own model, unvaried")
 
+    # A plan library (planners/library.py): each iteration the last `library_candidates` candidates
+    # are the plans a full-budget lock-step run made from the states nearest this one.
+    library: str | None = Field(
+        None, description="plan library file (.npz, `dexmpc library build`) to seed candidates from"
+    )
+    library_candidates: int = Field(
+        0, ge=0, le=4096, description="candidates that come from the plan library each iteration (0: none)"
+    )
+
     def describe(self) -> tuple[str, str]:
         """(the planner's name, how it turns the candidates' costs into the action it sends), in
         plain words for people and for a vision-language model's prompt (the adapt loop)."""
@@ -100,6 +112,13 @@ class SamplingConfig(BaseModel):
             raise ValueError("vary needs variants > 1 (variant 0 is the planner's own model)")
         if self.variants > 1 and not self.vary:
             raise ValueError(f"variants={self.variants} needs ranges to draw them from (vary)")
+        if self.library_candidates and self.library is None:
+            raise ValueError(f"library_candidates={self.library_candidates} needs a plan library (library)")
+        if self.library_candidates >= self.num_samples:
+            raise ValueError(
+                f"library_candidates={self.library_candidates} must be below num_samples={self.num_samples} "
+                "(candidate 0 is the nominal)"
+            )
         return self
 
     @field_validator("shared_noise_actuators")
@@ -153,6 +172,7 @@ class SamplingPlanner(ABC):
             np.zeros(config.num_knots),
             np.zeros((config.num_knots, self.low.size)),
         )
+        self.library = None if not config.library_candidates else planner_library(config, backend.model)
         self.variants: ModelVariants | None = None
         if config.vary:
             self.variants = ModelVariants(
@@ -248,6 +268,10 @@ class SamplingPlanner(ABC):
         """One planning iteration from `state` at time `now`; updates the nominal."""
         cfg = self.config
         times, candidates = self.sample(now)
+        if self.library is not None:
+            n = cfg.library_candidates
+            plans = self.library.nearest(state_key(self.backend.model, state), n)
+            candidates[-len(plans) :] = np.clip(plans, self.low, self.high)
         steps = now + self._step_offsets
         controls = spline.evaluate(times, candidates, steps, cfg.order)
         if self.variants is None:
@@ -265,6 +289,16 @@ class SamplingPlanner(ABC):
         best = int(np.argmin(costs))
         self.nominal = (times, self.update(candidates, costs))
         return PlanResult(costs=costs, best=best, best_sensordata=best_sensordata[best].copy())
+
+
+def planner_library(config: SamplingConfig, model: mujoco.MjModel) -> PlanLibrary:
+    """The plan library `config` names, checked to fit its spline and `model`; LibraryError (one line)."""
+    library = load_library(config.library or "")
+    try:
+        library.check_fits(model, config.num_knots, config.order, config.horizon * model.opt.timestep)
+    except LibraryError as exc:
+        raise LibraryError(f"{config.library}: {exc}") from None
+    return library
 
 
 def check_lookahead(value: object) -> float | str | None:

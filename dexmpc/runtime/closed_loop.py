@@ -24,7 +24,7 @@ from dexmpc.estimation.base import Estimate, Estimator
 from dexmpc.estimation.full_state import FullStateEstimator
 from dexmpc.planners.registry import build_planner
 from dexmpc.planners.rollout_backend import RolloutBackend
-from dexmpc.planners.sampling import MAX_LOOKAHEAD_S, PlanResult, SamplingConfig, check_lookahead
+from dexmpc.planners.sampling import MAX_LOOKAHEAD_S, PlanResult, SamplingConfig, SamplingPlanner, check_lookahead
 from dexmpc.plants.base import Observation, Plant
 from dexmpc.plants.sim import MAX_PLANT_DIVERGENCES, PlantDiverged, SimPlant
 from dexmpc.tasks.base import EpisodeLog, Task
@@ -98,6 +98,9 @@ class ClosedLoop:
         # the newest plan's per-step cost terms over its horizon (its best candidate's), for live plots
         self.horizon_terms: dict[str, np.ndarray] = {}
         self._planner_lock = threading.Lock()  # real-time mode: the planner thread shares the planner
+        # lock-step: called after each control period's planning with the state planned from and the
+        # planner (a plan library's recorder reads the plan it made there)
+        self.plan_observer: Callable[[np.ndarray, SamplingPlanner], None] | None = None
         self._seed = seed
 
     def close(self) -> None:
@@ -239,6 +242,8 @@ class ClosedLoop:
         self.task.update_targets(estimate.sensordata, estimate.time)
         for _ in range(self.planner.config.iterations):
             result = self.planner.iterate(estimate.state, estimate.time, self.task.objective)
+        if self.plan_observer is not None:
+            self.plan_observer(estimate.state, self.planner)
         return self._breakdown(result)
 
     def _breakdown(self, result: PlanResult) -> dict[str, float]:

@@ -29,8 +29,9 @@ from dexmpc.cost.weights import ConfigError, load_cost_config, read_toml, valida
 from dexmpc.estimation import build_estimator
 from dexmpc.estimation.offset import OffsetUnmeasurable, measure_ball_offset
 from dexmpc.models.scene import Scene, SceneOptions, build_scene
+from dexmpc.planners.library import LibraryError
 from dexmpc.planners.registry import planner_config
-from dexmpc.planners.sampling import SamplingConfig, check_lookahead
+from dexmpc.planners.sampling import SamplingConfig, check_lookahead, planner_library
 from dexmpc.plants.sim import SimPlant
 from dexmpc.plants.twin import build_plant, perturb_model
 from dexmpc.runtime.closed_loop import CONTROL_HZ, ClosedLoop, StepRecorder
@@ -216,6 +217,11 @@ def prepare(spec: RunSpec) -> _Prepared:
     planner_config = planner_settings(
         file_planner(spec.weights_path, task.planner_defaults, scene.model), spec.planner, scene.model
     )
+    if planner_config.library_candidates:  # a missing or misfit library fails here, before anything runs
+        try:
+            planner_library(planner_config, scene.model)
+        except LibraryError as exc:
+            raise ConfigError(str(exc)) from None
     plant = build_plant(spec.plant, scene, task.initial_ctrl(), task, seed=spec.seed)
     ball_offset = spec.ball_offset
     if ball_offset == "measure":  # on a plant of its own, so the run's plant starts untouched

@@ -111,6 +111,10 @@ class Task(ABC):
     # in real time, plan from the estimate predicted this far ahead ("auto" or seconds) unless the run
     # says otherwise; None: from the estimate itself. Set from the [realtime] table of defaults_file
     realtime_lookahead: ClassVar[float | str | None] = None
+    # how much the ball's position, orientation, velocity and spin count, against a joint's 1, when a
+    # plan library (planners/library.py) recorded on this task looks up the nearest states; set
+    # from the [library] table of defaults_file (missing parts: 1)
+    library_key: ClassVar[dict[str, float]] = {}
 
     # the cost terms this task uses: the weights search spaces and proposers may set (the arm's and
     # Landing, whose ball never flies off its own accord, only where a task says so)
@@ -140,6 +144,8 @@ class Task(ABC):
             cls.in_hand_point = _point(targets["in_hand_point"], f"{what} in_hand_point")
         if "lookahead" in data.get("realtime", {}):
             cls.realtime_lookahead = _lookahead(data["realtime"]["lookahead"], f"{cls.name} defaults [realtime]")
+        if "library" in data:
+            cls.library_key = _library_key(data["library"], f"{cls.name} defaults [library]")
 
     def __init__(
         self,
@@ -396,6 +402,20 @@ def _option_defaults(cls: type[Task], option: str, value: str) -> tuple[CostConf
     cost = _cost(_merged(data, {"weights": table.get("weights", {})}), what)
     planner = _planner(table.get("planner", {}), what, base=cls.planner_defaults)
     return cost, planner
+
+
+LIBRARY_KEY_PARTS = ("ball_position", "ball_orientation", "ball_velocity", "ball_spin")
+
+
+def _library_key(table: object, what: str) -> dict[str, float]:
+    if not isinstance(table, dict) or any(k not in LIBRARY_KEY_PARTS for k in table):
+        raise TaskError(f"{what}: a table of {', '.join(LIBRARY_KEY_PARTS)}")
+    out = {}
+    for key, value in table.items():
+        if isinstance(value, bool) or not isinstance(value, int | float) or not (0 <= value < math.inf):
+            raise TaskError(f"{what} {key}: a finite number >= 0 (got {value!r})")
+        out[key] = float(value)
+    return out
 
 
 def _lookahead(value: object, what: str) -> float | str:
