@@ -68,7 +68,9 @@ class PlanLibrary:
         """The knots (count, S, nu) stored for the `count` keys nearest `key`, nearest first."""
         count = min(count, len(self))
         query = np.asarray(key, dtype=np.float32) * self._scale
-        distance = self._norms - 2.0 * (self._points @ query)  # + |query|^2, the same for all
+        # + |query|^2, the same for all. einsum, not @: a BLAS call's spinning threads would take the
+        # cores from the rollout threads (a real-time iteration took 41 ms instead of 28 with @)
+        distance = self._norms - 2.0 * np.einsum("ij,j->i", self._points, query)
         index = np.argpartition(distance, count - 1)[:count] if count < len(self) else np.arange(len(self))
         return self.knots[index[np.argsort(distance[index])]].astype(float)
 
