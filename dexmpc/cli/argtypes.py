@@ -9,6 +9,7 @@ from collections.abc import Callable
 from pydantic.fields import FieldInfo
 
 from dexmpc.planners.registry import field_limits
+from dexmpc.runtime.over_seeds import parse_seeds
 from dexmpc.runtime.spec import MAX_DURATION_S, SEED_LIMIT
 
 
@@ -134,6 +135,18 @@ def seed(text: str) -> int:
     if not 0 <= value < SEED_LIMIT:
         raise argparse.ArgumentTypeError(f"a seed must be an integer from 0 to {SEED_LIMIT - 1} (got {value})")
     return value
+
+
+def seed_list(text: str) -> list[int]:
+    """--seeds: N, A-B or a list; each seed checked as every command checks one (`seed`)."""
+    try:
+        return [seed(str(value)) for value in parse_seeds(text)]
+    except ValueError as exc:
+        try:
+            int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+        return [seed(text)]  # one integer out of range (e.g. -1): the message every command gives
 
 
 positive_seconds = number(what="number of seconds")

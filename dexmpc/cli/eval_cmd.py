@@ -23,7 +23,7 @@ from rich.console import Console
 from rich.table import Table
 
 from dexmpc.cli import EXIT_FAILED, EXIT_INTERRUPTED, PROG
-from dexmpc.cli.argtypes import duration_seconds, integer, seed
+from dexmpc.cli.argtypes import duration_seconds, integer, seed_list
 from dexmpc.cli.planner_args import add_planner_arguments, planner_overrides
 from dexmpc.cli.plant_args import add_plant_arguments, plant_options
 from dexmpc.runtime.eval_resume import clear_series, finished_episodes, save_series
@@ -43,7 +43,6 @@ from dexmpc.runtime.evaluate import (
     write_records,
 )
 from dexmpc.runtime.outputs import interrupts_held
-from dexmpc.runtime.over_seeds import parse_seeds
 
 DEFAULT_OUT = os.path.join("runs", "eval")
 
@@ -78,7 +77,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "--seed",
         dest="seeds",
         metavar="SEEDS",
-        type=_seeds,
+        type=seed_list,
         default=[0],
         help="seed(s) of every episode: N, A-B or a list like 0,2,5; with several, each episode runs once per "
         "seed and each metric gets its mean and 95 %% interval over the seeds (default: 0)",
@@ -111,18 +110,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     add_plant_arguments(parser)
     parser.set_defaults(func=run)
     return parser
-
-
-def _seeds(text: str) -> list[int]:
-    """--seeds: N, A-B or a list; each seed checked as every command checks one (`argtypes.seed`)."""
-    try:
-        return [seed(str(value)) for value in parse_seeds(text)]
-    except ValueError as exc:
-        try:
-            int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(str(exc)) from None
-        return [seed(text)]  # one integer out of range (e.g. -1): the message every command gives
 
 
 def run(args: argparse.Namespace, episode_fn=None) -> int:

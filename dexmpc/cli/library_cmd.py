@@ -10,20 +10,12 @@ import argparse
 import json
 
 from dexmpc.cli import PROG
-from dexmpc.cli.argtypes import integer, number
+from dexmpc.cli.argtypes import duration_seconds, integer, seed_list
 from dexmpc.cli.planner_args import add_planner_arguments, planner_overrides
 from dexmpc.cost.weights import ConfigError
 from dexmpc.runtime.library_build import build_library
 from dexmpc.runtime.outputs import check_output_path
-from dexmpc.runtime.over_seeds import parse_seeds
 from dexmpc.runtime.spec import RunSpec
-
-
-def _seeds(text: str) -> list[int]:
-    try:
-        return parse_seeds(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -46,9 +38,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     )
     build.add_argument("task", metavar="TASK", help="task name: catching, flipping, flipping_arm, rolling")
     build.add_argument("--out", metavar="FILE.npz", required=True, help="the library to write")
-    build.add_argument("--seeds", type=_seeds, default=[5, 6], help="seeds to record: 5 | 5-6 | 5,7 (default: 5-6)")
+    build.add_argument("--seeds", type=seed_list, default=[5, 6], help="seeds to record: 5 | 5-6 | 5,7 (default: 5-6)")
     build.add_argument(
-        "--duration", type=number(what="duration"), default=180.0, help="simulated seconds per seed (default: 180)"
+        "--duration", type=duration_seconds, default=180.0, help="simulated seconds per seed (default: 180)"
     )
     build.add_argument(
         "--workers", type=integer(1), default=1, help="seeds recorded at once, one process each (default: 1)"
