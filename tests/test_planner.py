@@ -179,6 +179,40 @@ def test_iterate_retimes_the_knots(scene, backend, start_state):
     np.testing.assert_allclose(planner.knot_times, 0.6 + np.arange(5) * 0.0625, rtol=0, atol=1e-12)
 
 
+def test_a_plan_made_for_a_later_start_leaves_the_earlier_sends_to_the_plan_it_replaced(scene, backend, start_state):
+    # real time plans from a predicted later start; ready before it, the sends in between are
+    # still the replaced plan's, as the prediction it was planned from assumed
+    planner = _planner(scene, backend, order=0, num_samples=4, num_knots=3, horizon=10)
+    planner.reset(HOLD_POSE, 0.0)
+    held = planner.action(0.0)
+    planner.iterate(get_state(scene.model, start_state), 0.1, RollingTask(scene).objective)
+    np.testing.assert_array_equal(planner.action(0.05), held)
+    np.testing.assert_array_equal(planner.action(0.1), planner.knots[0])
+
+
+def test_a_prediction_rolls_out_what_is_in_effect(scene, backend, start_state):
+    # predicting from before the newest plan's start: the replaced plan up to that start, then it
+    planner = _planner(scene, backend, order=0, num_samples=4, num_knots=3, horizon=10)
+    planner.reset(HOLD_POSE, 0.0)
+    state = get_state(scene.model, start_state)
+    planner.iterate(state, 0.03, RollingTask(scene).objective)
+    times = np.arange(5) * scene.model.opt.timestep  # 0.00 .. 0.04
+    held = np.clip(HOLD_POSE, scene.ctrl_low, scene.ctrl_high)
+    want = np.where((times < 0.03 - 1e-9)[:, None], held, planner.knots[0])
+    np.testing.assert_array_equal(planner.controls(times), want)
+    states, _ = backend.run(state, want[None])
+    predicted, _ = planner.predict(state, 0.0, 0.05)
+    np.testing.assert_array_equal(predicted, states[0, -1])
+
+
+def test_reset_forgets_the_replaced_plan(scene, backend, start_state):
+    planner = _planner(scene, backend, order=0, num_samples=4, num_knots=3, horizon=10)
+    planner.reset(HOLD_POSE, 0.0)
+    planner.iterate(get_state(scene.model, start_state), 0.1, RollingTask(scene).objective)
+    planner.reset(scene.ctrl_low, 0.2)
+    np.testing.assert_array_equal(planner.action(0.15), scene.ctrl_low)  # before the start: held
+
+
 def test_chosen_cost_never_exceeds_the_nominal_and_new_nominal_is_the_best(scene, backend, start_state):
     task = RollingTask(scene)
     cfg = dict(order=1, num_samples=12, num_knots=4, horizon=20, sigma=0.2)

@@ -5,7 +5,9 @@ from the previous nominal), let the algorithm draw K candidate knot sets around 
 (`sample_knots`), clamp them to the control limits, roll all K out for T steps from the current
 state, cost each with the objective it is given (candidates whose rollout diverges, non-finite or
 exploding state, cost +inf), and let the algorithm make the new nominal from the candidates and
-their costs (`update`). The action at a time is the nominal's value there. With a plan library
+their costs (`update`). The action at a time is the nominal's value there, or before the
+nominal's first knot the value of the plan it replaced (a real-time plan made for a later start
+and ready early leaves the sends before that start as its prediction assumed). With a plan library
 (planners/library.py), the last candidates are the library's plans for the nearest states instead.
 
 An algorithm (Predictive Sampling, MPPI, CEM: one file each) supplies only `sample_knots` and
@@ -33,6 +35,7 @@ from dexmpc.planners.rollout_backend import RolloutBackend
 
 # cost of a candidate trajectory batch: sensordata (K, T, ns) -> (K,)
 CostFn = Callable[[np.ndarray], np.ndarray]
+Plan = tuple[np.ndarray, np.ndarray]  # a spline plan: knot times (S,), knot values (S, nu)
 
 DIVERGED_STATE = 1e4  # |state| beyond this counts as a blown-up simulation
 MAX_LOOKAHEAD_S = 0.5  # the furthest a real-time run predicts its estimate ahead (`predict`)
@@ -166,12 +169,11 @@ class SamplingPlanner(ABC):
         if shared is not None and any(i >= self.low.size for i in shared):
             raise ValueError(f"shared_noise_actuators {list(shared)}: there are only {self.low.size} actuators")
         self._shared = slice(None) if shared is None else np.array(shared, dtype=int)
-        # (knot times (S,), knot values (S, nu)), swapped as one object so a thread reading the
-        # action never sees new times with old values
-        self.nominal: tuple[np.ndarray, np.ndarray] = (
-            np.zeros(config.num_knots),
-            np.zeros((config.num_knots, self.low.size)),
-        )
+        # (the plan the last iteration replaced or None, the nominal): each plan (knot times (S,),
+        # knot values (S, nu)). Swapped as one object, so a thread reading the action never sees
+        # new times with old values. The replaced plan stays in effect before the nominal's first
+        # knot: real time plans from a predicted later start, and a plan may be ready before it.
+        self._plans: tuple[Plan | None, Plan] = (None, (np.zeros(s), np.zeros((s, self.low.size))))
         self.library = None if not config.library_candidates else planner_library(config, backend.model)
         self.variants: ModelVariants | None = None
         if config.vary:
@@ -202,6 +204,15 @@ class SamplingPlanner(ABC):
     # --- shared ---------------------------------------------------------------------------------
 
     @property
+    def nominal(self) -> Plan:
+        """The newest plan: (knot times (S,), knot values (S, nu))."""
+        return self._plans[1]
+
+    @nominal.setter
+    def nominal(self, plan: Plan) -> None:
+        self._plans = (None, plan)
+
+    @property
     def knot_times(self) -> np.ndarray:
         return self.nominal[0]
 
@@ -218,10 +229,22 @@ class SamplingPlanner(ABC):
     def _knot_times(self, now: float) -> np.ndarray:
         return now + self._knot_offsets
 
+    def controls(self, times: np.ndarray) -> np.ndarray:
+        """The plan in effect at `times` (T, nu): the nominal's controls, but before its first knot
+        (a plan made for a later start and ready early) those of the nominal it replaced, which
+        the predictions it was planned from assumed are still being sent."""
+        times = np.asarray(times, dtype=float)
+        replaced, (knot_times, knots) = self._plans
+        values = spline.evaluate(knot_times, knots[None], times, self.config.order)[0]
+        if replaced is not None:
+            early = times < knot_times[0] - 1e-9
+            if early.any():
+                values[early] = spline.evaluate(replaced[0], replaced[1][None], times[early], self.config.order)[0]
+        return values
+
     def action(self, time: float) -> np.ndarray:
-        """The nominal's control at `time`."""
-        knot_times, knots = self.nominal
-        return spline.evaluate(knot_times, knots[None], np.array([time]), self.config.order)[0, 0]
+        """The control the plan in effect gives at `time` (`controls`)."""
+        return self.controls(np.array([time]))[0]
 
     def predict(self, state: np.ndarray, now: float, ahead: float) -> tuple[np.ndarray, float]:
         """The state `ahead` seconds after `state` (at `now`) under the nominal's actions -- what the
@@ -230,8 +253,7 @@ class SamplingPlanner(ABC):
         steps = round(ahead / self.dt)
         if steps < 1:
             return state.copy(), now
-        knot_times, knots = self.nominal
-        controls = spline.evaluate(knot_times, knots[None], now + np.arange(steps) * self.dt, self.config.order)
+        controls = self.controls(now + np.arange(steps) * self.dt)[None]
         states, _ = self.backend.run(state, controls)
         final = states[0, -1].copy()
         if not np.isfinite(final).all():
@@ -257,9 +279,8 @@ class SamplingPlanner(ABC):
     def sample(self, now: float) -> tuple[np.ndarray, np.ndarray]:
         """Re-timed knot times (S,) and clamped candidate knots (K, S, nu); candidate 0 is the nominal."""
         times = self._knot_times(now)
-        knot_times, knots = self.nominal
-        centre = spline.evaluate(knot_times, knots[None], times, self.config.order)[0]
-        self.retime_params(knot_times, times)
+        centre = self.controls(times)
+        self.retime_params(self.nominal[0], times)
         candidates = self.sample_knots(centre)
         np.clip(candidates, self.low, self.high, out=candidates)
         return times, candidates
@@ -287,7 +308,7 @@ class SamplingPlanner(ABC):
             costs = aggregate(flat.reshape(k, r), cfg.risk, cfg.risk_alpha, cfg.risk_aversion)
             best_sensordata = sensordata[:, 0]  # the breakdown on variant 0 (the nominal model, by default)
         best = int(np.argmin(costs))
-        self.nominal = (times, self.update(candidates, costs))
+        self._plans = (self.nominal, (times, self.update(candidates, costs)))
         return PlanResult(costs=costs, best=best, best_sensordata=best_sensordata[best].copy())
 
 
