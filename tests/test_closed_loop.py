@@ -219,6 +219,17 @@ def test_the_auto_lookahead_predicts_to_when_the_plan_will_be_used(scene):
         loop.close()
 
 
+def test_the_sends_a_prediction_holds_are_where_the_plant_reaches_the_control_times(scene):
+    # a 10-ms plant reaches the 30-Hz control times 1/30, 2/30, 3/30 s at 0.04, 0.07, 0.10 s
+    task = RollingTask(scene)
+    loop = ClosedLoop(task, task.planner_defaults, seed=0, nthread=1)
+    try:
+        loop.reset()
+        np.testing.assert_allclose(loop.send_times(0.0, 0.1), [0.0, 0.04, 0.07])
+    finally:
+        loop.close()
+
+
 def test_a_plan_ready_before_the_next_send_acts_from_that_send():
     assert first_send_after(10.02, (10.0, 3.0), 1 / 30) == pytest.approx(3.0 + 1 / 30)
 

@@ -205,6 +205,18 @@ def test_a_prediction_rolls_out_what_is_in_effect(scene, backend, start_state):
     np.testing.assert_array_equal(predicted, states[0, -1])
 
 
+def test_a_prediction_holds_each_send_until_the_next(scene, backend, start_state):
+    # what a control loop sends: the plan's value at each send, held, not the plan at every step
+    planner = _planner(scene, backend, order=1, num_samples=4, num_knots=3, horizon=10)
+    planner.reset(HOLD_POSE, 0.0)
+    planner.nominal = (planner.knot_times, np.linspace(scene.ctrl_low, scene.ctrl_high, 3))
+    state = get_state(scene.model, start_state)
+    held = planner.controls(np.array([0.0, 0.0, 0.0, 0.03, 0.03, 0.03]))
+    states, _ = backend.run(state, held[None])
+    predicted, _ = planner.predict(state, 0.0, 0.06, sends=np.array([0.0, 0.03]))
+    np.testing.assert_array_equal(predicted, states[0, -1])
+
+
 def test_reset_forgets_the_replaced_plan(scene, backend, start_state):
     planner = _planner(scene, backend, order=0, num_samples=4, num_knots=3, horizon=10)
     planner.reset(HOLD_POSE, 0.0)

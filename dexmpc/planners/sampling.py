@@ -246,15 +246,23 @@ class SamplingPlanner(ABC):
         """The control the plan in effect gives at `time` (`controls`)."""
         return self.controls(np.array([time]))[0]
 
-    def predict(self, state: np.ndarray, now: float, ahead: float) -> tuple[np.ndarray, float]:
-        """The state `ahead` seconds after `state` (at `now`) under the nominal's actions -- what the
-        plant is being sent while this plan is computed -- and its time; one rollout. A prediction
-        that does not stay finite gives back `state` and `now`."""
+    def predict(
+        self, state: np.ndarray, now: float, ahead: float, sends: np.ndarray | None = None
+    ) -> tuple[np.ndarray, float]:
+        """The state `ahead` seconds after `state` (at `now`) under the actions the plant is being
+        sent while this plan is computed, and its time; one rollout. `sends`: the times (from
+        `now` on) the plant gets a new action, each held until the next, as a control loop sends
+        them; None: the plan in effect at every step. A prediction that does not stay finite
+        gives back `state` and `now`."""
         steps = round(ahead / self.dt)
         if steps < 1:
             return state.copy(), now
-        controls = self.controls(now + np.arange(steps) * self.dt)[None]
-        states, _ = self.backend.run(state, controls)
+        times = now + np.arange(steps) * self.dt
+        if sends is not None and len(sends):
+            sends = np.sort(np.asarray(sends, dtype=float))
+            held = np.clip(np.searchsorted(sends, times + 1e-9, side="right") - 1, 0, None)
+            times = sends[held]
+        states, _ = self.backend.run(state, self.controls(times)[None])
         final = states[0, -1].copy()
         if not np.isfinite(final).all():
             return state.copy(), now

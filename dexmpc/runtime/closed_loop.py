@@ -287,7 +287,16 @@ class ClosedLoop:
         ahead = self.lookahead
         if ahead == "auto":
             ahead = 0.0 if use_at is None else min(max(use_at - estimate.time, 0.0), MAX_LOOKAHEAD_S)
-        return self.planner.predict(estimate.state, estimate.time, ahead)
+        sends = self.send_times(estimate.time, estimate.time + ahead)
+        return self.planner.predict(estimate.state, estimate.time, ahead, sends)
+
+    def send_times(self, start: float, end: float) -> np.ndarray:
+        """The plant times from `start` up to `end` at which the loop sends an action, each held
+        until the next: `start` itself (the action in effect there), then each 30-Hz control time
+        where the plant reaches it (`Plant.reached`)."""
+        period = 1.0 / CONTROL_HZ
+        later = (self.plant.reached(k * period) for k in range(math.floor(start / period), math.ceil(end / period) + 1))
+        return np.array([start, *sorted(t for t in later if start + 1e-9 < t < end - 1e-9)])
 
     def run_realtime(
         self, duration: float, on_step: StepCallback | None = None, hold: Callable[[], float] | None = None
