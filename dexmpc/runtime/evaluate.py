@@ -265,23 +265,20 @@ def run_episodes(
     try:
         if queue:  # a resumed evaluation may have nothing left to run
             pool = WorkerPool(episode_fn, min(workers, len(queue)), describe=_error_text)
-        while pool is not None and (queue or pool.in_flight):
-            while queue and pool.in_flight < pool.capacity:
-                pool.submit(*queue.pop(0))
-            for done in pool.poll(1.0):
-                spec = specs[done.key]
-                if done.ok:
-                    entry = done.result["result"]
-                    outcome.series[spec.name] = done.result["series"]
-                elif done.crash:
-                    entry = _failure(spec, f"RuntimeError: the worker process died ({done.crash})")
-                else:
-                    entry = _failure(spec, done.error or "no message")
-                outcome.results[spec.name] = entry
-                if checkpoint is not None:
-                    checkpoint(outcome, spec.name)
-                if on_done is not None:
-                    on_done(spec.name, entry, len(outcome.results), len(outcome.specs))
+        for done in pool.outcomes(queue) if pool is not None else []:
+            spec = specs[done.key]
+            if done.ok:
+                entry = done.result["result"]
+                outcome.series[spec.name] = done.result["series"]
+            elif done.crash:
+                entry = _failure(spec, f"RuntimeError: the worker process died ({done.crash})")
+            else:
+                entry = _failure(spec, done.error or "no message")
+            outcome.results[spec.name] = entry
+            if checkpoint is not None:
+                checkpoint(outcome, spec.name)
+            if on_done is not None:
+                on_done(spec.name, entry, len(outcome.results), len(outcome.specs))
     except KeyboardInterrupt:
         outcome.interrupted = True
     finally:

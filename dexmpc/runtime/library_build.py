@@ -87,13 +87,10 @@ def build_library(spec: RunSpec, seeds: list[int], out: str | Path, workers: int
     else:
         pool = WorkerPool(record_episode, min(workers, len(queue)))
         try:
-            while queue or pool.in_flight:
-                while queue and pool.in_flight < pool.capacity:
-                    pool.submit(*queue.pop(0))
-                for done in pool.poll(1.0):
-                    if not done.ok:
-                        raise ConfigError(f"seed {seeds[done.key]} failed: {done.error}")
-                    results[done.key] = done.result
+            for done in pool.outcomes(queue):
+                if not done.ok:
+                    raise ConfigError(f"seed {seeds[done.key]} failed: {done.error}")
+                results[done.key] = done.result
         finally:
             pool.shutdown()
     recorded = [results[i] for i in range(len(seeds))]

@@ -16,7 +16,7 @@ import signal
 import threading
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
 from pathlib import Path
@@ -214,6 +214,15 @@ class WorkerPool:
                 )
                 self._replace(worker)
         return out
+
+    def outcomes(self, requests: list[tuple[int, Any]], timeout: float = 1.0) -> Iterator[Outcome]:
+        """Submit `requests` ((key, request), in order) as workers come free and yield each one's
+        `Outcome` as it finishes, until none is left queued or in flight."""
+        queue = list(requests)
+        while queue or self.in_flight:
+            while queue and self.in_flight < self.capacity:
+                self.submit(*queue.pop(0))
+            yield from self.poll(timeout)
 
     def running_keys(self) -> list[int]:
         return [w.key for w in self._workers if w.key is not None]
