@@ -13,7 +13,7 @@ import pytest
 from conftest import one_error_line
 
 from dexmpc.cli.main import UsageError, _join_dashed_values, build_parser, main
-from dexmpc.cli.planner_args import PLANNER_FLAGS, TEXT_FLAGS
+from dexmpc.cli.planner_args import PLANNER_FLAGS, SWITCH_FLAGS, TEXT_FLAGS
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.scene import build_scene
 from dexmpc.planners.registry import field_limits, parameter_field
@@ -190,6 +190,7 @@ def test_plain_axis_means_positive():
         (["run", "flipping", "--shared-actuators", "index_mcp,wrist"], "unknown actuator 'wrist'"),
         (["run", "flipping", "--shared-actuators", "panda_joint4"], "unknown actuator"),  # no arm here
         (["run", "flipping", "--shared-actuators", ","], "no actuators"),
+        (["run", "flipping", "--hold-sends", "yes"], "--hold-sends"),
     ],
 )
 def test_user_errors(argv, fragment, capsys):
@@ -282,7 +283,9 @@ def test_planner_flags_override_the_task_defaults(tmp_path):
     }
 
 
-NUMERIC_PLANNER_FLAGS = [(flag, field) for flag, field in PLANNER_FLAGS.items() if flag not in TEXT_FLAGS]
+NUMERIC_PLANNER_FLAGS = [
+    (flag, field) for flag, field in PLANNER_FLAGS.items() if flag not in TEXT_FLAGS + SWITCH_FLAGS
+]
 
 
 def _parse_planner_flag(flag: str, value: float) -> object:
@@ -324,6 +327,12 @@ def test_noise_correlation_flag_reaches_the_planner(tmp_path):
     out = tmp_path / "out.json"
     assert main(["run", "flipping", "--duration", "0.1", "--noise-correlation", "0.5", "--json", str(out)]) == 0
     assert json.loads(out.read_text())["config"]["planner"]["noise_correlation"] == 0.5
+
+
+def test_hold_sends_flag_reaches_the_planner(tmp_path):
+    out = tmp_path / "out.json"
+    assert main(["run", "flipping", "--duration", "0.1", "--hold-sends", "on", "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["config"]["planner"]["hold_sends"] is True
 
 
 @pytest.mark.parametrize(

@@ -230,6 +230,18 @@ def test_the_sends_a_prediction_holds_are_where_the_plant_reaches_the_control_ti
         loop.close()
 
 
+def test_a_planner_that_holds_sends_plans_on_the_sends_of_its_horizon(scene):
+    # lock-step from 0 s with a 0.2-s horizon: the sends at 0, 0.04, 0.07, ... 0.17 s
+    task = RollingTask(scene)
+    config = task.planner_defaults.model_copy(update={"hold_sends": True, "horizon": 20})
+    loop = ClosedLoop(task, config, seed=0, nthread=1)
+    try:
+        loop.reset()
+        np.testing.assert_allclose(loop._rollout_sends(0.0), [0.0, 0.04, 0.07, 0.10, 0.14, 0.17])
+    finally:
+        loop.close()
+
+
 def test_a_plan_ready_before_the_next_send_acts_from_that_send():
     assert first_send_after(10.02, (10.0, 3.0), 1 / 30) == pytest.approx(3.0 + 1 / 30)
 

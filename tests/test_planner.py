@@ -217,6 +217,26 @@ def test_a_prediction_holds_each_send_until_the_next(scene, backend, start_state
     np.testing.assert_array_equal(predicted, states[0, -1])
 
 
+def test_rollouts_given_the_sends_hold_each_sends_control(scene, backend, start_state):
+    # each candidate is costed on what the plant would get: its value at each send, held
+    cfg = dict(order=1, num_samples=4, num_knots=3, horizon=6)
+    planner, twin = _planner(scene, backend, seed=5, **cfg), _planner(scene, backend, seed=5, **cfg)
+    for p in (planner, twin):
+        p.reset(HOLD_POSE, 0.0)
+    knot_times, candidates = twin.sample(0.0)
+    rolled = []
+    run = backend.run
+    backend.run = lambda state, controls: rolled.append(controls.copy()) or run(state, controls)
+    try:
+        planner.iterate(
+            get_state(scene.model, start_state), 0.0, RollingTask(scene).objective, sends=np.array([0.0, 0.04])
+        )
+    finally:
+        del backend.run
+    held = np.array([0.0, 0.0, 0.0, 0.0, 0.04, 0.04])
+    np.testing.assert_array_equal(rolled[0], spline.evaluate(knot_times, candidates, held, 1))
+
+
 def test_reset_forgets_the_replaced_plan(scene, backend, start_state):
     planner = _planner(scene, backend, order=0, num_samples=4, num_knots=3, horizon=10)
     planner.reset(HOLD_POSE, 0.0)

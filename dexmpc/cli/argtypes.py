@@ -98,6 +98,13 @@ def from_field(field: FieldInfo, *, what: str = "number") -> Callable[[str], flo
     return interval(**limits, what=what)
 
 
+def on_off(text: str) -> bool:
+    """A switch: on or off."""
+    if text not in ("on", "off"):
+        raise argparse.ArgumentTypeError(f"must be on or off (got {text!r})")
+    return text == "on"
+
+
 def point3(text: str) -> tuple[float, float, float]:
     """X,Y,Z: three finite floats separated by commas."""
     parts = text.split(",")

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from collections.abc import Mapping
 
-from dexmpc.cli.argtypes import from_field
+from dexmpc.cli.argtypes import from_field, on_off
 from dexmpc.cost.weights import ConfigError
 from dexmpc.planners.registry import config_type, owners, parameter_field, planner_names
 
@@ -28,8 +28,10 @@ PLANNER_FLAGS = {
     "smoothing": "smoothing",
     "library": "library",  # a path: its own flag, below
     "library_candidates": "library_candidates",
+    "hold_sends": "hold_sends",
 }
 TEXT_FLAGS = ("shared_actuators", "library")  # actuator names and a path, not numbers: their own flags
+SWITCH_FLAGS = ("hold_sends",)  # on / off
 PLANNER_HELP = (
     "sampling planner: ps (Predictive Sampling), mppi or cem (default: the task's, ps); "
     "another than the task's keeps the task's K, T, knots, order, sigma and iterations"
@@ -54,7 +56,9 @@ def add_planner_arguments(
         if flag in TEXT_FLAGS:  # added below
             continue
         field = parameter_field(field_name)
-        group.add_argument(_flag(dests[flag]), dest=dests[flag], type=from_field(field), help=field.description)
+        kind = on_off if flag in SWITCH_FLAGS else from_field(field)
+        metavar = "on|off" if flag in SWITCH_FLAGS else None
+        group.add_argument(_flag(dests[flag]), dest=dests[flag], type=kind, metavar=metavar, help=field.description)
     group.add_argument(
         _flag(dests["shared_actuators"]),
         dest=dests["shared_actuators"],

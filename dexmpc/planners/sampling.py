@@ -58,6 +58,12 @@ class SamplingConfig(BaseModel):
     # iterates as fast as it can, several times per control period (real-time mode here: ~5 for
     # K=10, T=25 on 2 cores), so 1 understates what a real-time planner does; Table I says nothing.
     iterations: int = Field(1, ge=1, le=64, description="lock-step planner iterations per 1/30 s control period")
+    # The plant holds each action the control loop sends (30 Hz) while a rollout steps every 10
+    # ms: on, the rollouts hold the spline's value at each send too, so a candidate is costed on
+    # the controls the plant will get (the loop passes its send times to `iterate`).
+    hold_sends: bool = Field(
+        False, description="rollouts hold each sent control until the next send, as the plant does"
+    )
     # Fraction rho of each knot's noise variance shared by all actuators: noise = sqrt(1 - rho) *
     # independent + sqrt(rho) * one common N(0, 1) per candidate and knot, so every actuator's
     # marginal noise is unchanged. 0 is mjpc's independent noise. Why: a motion that needs many
@@ -257,11 +263,7 @@ class SamplingPlanner(ABC):
         steps = round(ahead / self.dt)
         if steps < 1:
             return state.copy(), now
-        times = now + np.arange(steps) * self.dt
-        if sends is not None and len(sends):
-            sends = np.sort(np.asarray(sends, dtype=float))
-            held = np.clip(np.searchsorted(sends, times + 1e-9, side="right") - 1, 0, None)
-            times = sends[held]
+        times = held_at_sends(now + np.arange(steps) * self.dt, sends)
         states, _ = self.backend.run(state, self.controls(times)[None])
         final = states[0, -1].copy()
         if not np.isfinite(final).all():
@@ -293,15 +295,16 @@ class SamplingPlanner(ABC):
         np.clip(candidates, self.low, self.high, out=candidates)
         return times, candidates
 
-    def iterate(self, state: np.ndarray, now: float, cost: CostFn) -> PlanResult:
-        """One planning iteration from `state` at time `now`; updates the nominal."""
+    def iterate(self, state: np.ndarray, now: float, cost: CostFn, sends: np.ndarray | None = None) -> PlanResult:
+        """One planning iteration from `state` at time `now`; updates the nominal. `sends`: as in
+        `predict`, the rollouts hold each send's control; None: the spline at every step."""
         cfg = self.config
         times, candidates = self.sample(now)
         if self.library is not None:
             n = cfg.library_candidates
             plans = self.library.nearest(state_key(self.backend.model, state), n)
             candidates[-len(plans) :] = np.clip(plans, self.low, self.high)
-        steps = now + self._step_offsets
+        steps = held_at_sends(now + self._step_offsets, sends)
         controls = spline.evaluate(times, candidates, steps, cfg.order)
         if self.variants is None:
             states, sensordata = self.backend.run(state, controls)
@@ -318,6 +321,15 @@ class SamplingPlanner(ABC):
         best = int(np.argmin(costs))
         self._plans = (self.nominal, (times, self.update(candidates, costs)))
         return PlanResult(costs=costs, best=best, best_sensordata=best_sensordata[best].copy())
+
+
+def held_at_sends(times: np.ndarray, sends: np.ndarray | None) -> np.ndarray:
+    """Each of `times` moved back to the latest of `sends` at or before it (the first send for
+    earlier ones): where a control loop holds each send, the spline is evaluated there."""
+    if sends is None or not len(sends):
+        return times
+    sends = np.sort(np.asarray(sends, dtype=float))
+    return sends[np.clip(np.searchsorted(sends, times + 1e-9, side="right") - 1, 0, None)]
 
 
 def planner_library(config: SamplingConfig, model: mujoco.MjModel) -> PlanLibrary:

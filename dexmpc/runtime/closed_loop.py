@@ -240,8 +240,9 @@ class ClosedLoop:
         """The lock-step planning of one control period: `iterations` planner iterations from the
         estimate (each refines the nominal the previous one left)."""
         self.task.update_targets(estimate.sensordata, estimate.time)
+        sends = self._rollout_sends(estimate.time)
         for _ in range(self.planner.config.iterations):
-            result = self.planner.iterate(estimate.state, estimate.time, self.task.objective)
+            result = self.planner.iterate(estimate.state, estimate.time, self.task.objective, sends)
         if self.plan_observer is not None:
             self.plan_observer(estimate.state, self.planner)
         return self._breakdown(result)
@@ -289,6 +290,13 @@ class ClosedLoop:
             ahead = 0.0 if use_at is None else min(max(use_at - estimate.time, 0.0), MAX_LOOKAHEAD_S)
         sends = self.send_times(estimate.time, estimate.time + ahead)
         return self.planner.predict(estimate.state, estimate.time, ahead, sends)
+
+    def _rollout_sends(self, start: float) -> np.ndarray | None:
+        """The send times a plan from `start` meets over its horizon, for a planner whose rollouts
+        hold each send (`hold_sends`); None: they follow the spline at every step."""
+        if not self.planner.config.hold_sends:
+            return None
+        return self.send_times(start, start + self.planner.span)
 
     def send_times(self, start: float, end: float) -> np.ndarray:
         """The plant times from `start` up to `end` at which the loop sends an action, each held
@@ -339,7 +347,8 @@ class ClosedLoop:
                     t0 = wallclock.perf_counter()
                     self.task.update_targets(estimate.sensordata.copy(), estimate.time)
                     state, plan_from = self._predicted(estimate, first_use(t0, last_send))
-                    result = self.planner.iterate(state, plan_from, self.task.objective)
+                    sends = self._rollout_sends(plan_from)
+                    result = self.planner.iterate(state, plan_from, self.task.objective, sends)
                     done = self.plant.time
                     durations.append(wallclock.perf_counter() - t0)
                     with lock:
