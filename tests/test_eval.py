@@ -109,6 +109,16 @@ def test_eval_plans_every_episode_on_the_calibrated_model(tmp_path):
     assert palms == dict.fromkeys(ROLLING, 0.005)
 
 
+def test_eval_in_real_time_plans_every_episode_on_the_wall_clock(tmp_path):
+    out = tmp_path / "out"
+    argv = ["eval", "--tasks", "flipping", "--seeds", "1,2", "--duration", "0.3", "--realtime", "--out", str(out)]
+    assert main(argv) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert {name: entry["config"]["mode"] for name, entry in results.items()} == dict.fromkeys(
+        ["flipping@s1", "flipping@s2"], "realtime"
+    )
+
+
 # --- user errors ------------------------------------------------------------------------------
 
 
@@ -124,6 +134,7 @@ def test_eval_plans_every_episode_on_the_calibrated_model(tmp_path):
         (["eval", "--workers", "0"], "--workers"),
         (["eval", "--throws", "x"], "--throws"),
         (["eval", "--tasks", "rolling", "--hand-params", "/no/such/params.toml"], "params.toml"),
+        (["eval", "--tasks", "flipping", "--realtime", "--workers", "2"], "--workers"),
     ],
 )
 def test_eval_user_errors(argv, fragment, capsys, tmp_path):

@@ -2,7 +2,7 @@
 
     dexmpc eval [--tasks rolling,flipping,flipping_arm,catching] [--duration 600] [--seeds 0 | 0-4 | 0,2,5]
                 [--out DIR] [--workers N] [--weights TASK=FILE ...] [--throws 100]
-                [--planner ps|mppi|cem] [planner settings]
+                [--realtime] [--planner ps|mppi|cem] [planner settings]
 
 Outputs in --out (see dexmpc.runtime.evaluate): results.json, eval.json, results.md and PNG plots; with
 more than one seed also summary.json (each metric's mean and 95 % interval over the seeds).
@@ -26,6 +26,7 @@ from dexmpc.cli import EXIT_FAILED, EXIT_INTERRUPTED, PROG
 from dexmpc.cli.argtypes import duration_seconds, integer, seed_list
 from dexmpc.cli.planner_args import add_planner_arguments, planner_overrides
 from dexmpc.cli.plant_args import add_plant_arguments, plant_options
+from dexmpc.cost.weights import ConfigError
 from dexmpc.runtime.eval_resume import clear_series, finished_episodes, save_series
 from dexmpc.runtime.evaluate import (
     DEFAULT_EVAL_DURATION_S,
@@ -54,9 +55,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         description=(
             "Run each task with its default weights (or --weights TASK=FILE) in lock-step: rolling about all "
             "six axes (episodes rolling_+x ... rolling_-z), flipping, flipping on the arm, catching. Episodes run "
-            "in parallel worker processes, one core each. Writes to --out: results.json (each episode's "
-            "`dexmpc run --json` object), eval.json (machine, timing), results.md (a table like the paper's "
-            "Table III with the paper's numbers) and PNG plots."
+            "in parallel worker processes, one core each (--realtime: one at a time, on all cores). Writes to "
+            "--out: results.json (each episode's `dexmpc run --json` object), eval.json (machine, timing), "
+            "results.md (a table like the paper's Table III with the paper's numbers) and PNG plots."
         ),
         allow_abbrev=False,
     )
@@ -93,6 +94,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         default=[],
         help="weights TOML merged over TASK's defaults (rolling: all axes); repeat for several tasks",
     )
+    parser.add_argument(
+        "--realtime",
+        action="store_true",
+        help="plan in real time (the planner in a thread on the wall clock, as `dexmpc run --realtime`): "
+        "episodes run one at a time on all cores; several --seeds give the spread that single real-time runs "
+        "cannot",
+    )
     parser.add_argument("--throws", metavar="N", type=integer(1), default=100, help="catching throws (default: 100)")
     parser.add_argument(
         "--resume",
@@ -114,6 +122,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 
 def run(args: argparse.Namespace, episode_fn=None) -> int:
     """The command; episode_fn: a stand-in for `run_episode` (see `run_episodes`)."""
+    if args.realtime and (args.workers or 1) > 1:
+        raise ConfigError("--realtime runs one episode at a time on all cores; leave out --workers")
     tasks = parse_tasks(args.tasks)
     weights = parse_weights(args.weights)
     planner = planner_overrides(args)
@@ -127,12 +137,13 @@ def run(args: argparse.Namespace, episode_fn=None) -> int:
         throws=args.throws,
         plant_options=plant,
         planner=planner,
+        realtime=args.realtime,
     )
     out = prepare_out(args.out)
-    machine = machine_info()
+    machine = machine_info(args.realtime)
     finished = finished_episodes(out, specs, machine["mujoco"]) if args.resume else ({}, {})
     left = len(specs) - len(finished[0])
-    workers = max(1, min(args.workers or os.cpu_count() or 1, left))
+    workers = 1 if args.realtime else max(1, min(args.workers or os.cpu_count() or 1, left))
     settings = {
         "tasks": tasks,
         "duration_s": args.duration,
@@ -140,6 +151,7 @@ def run(args: argparse.Namespace, episode_fn=None) -> int:
         "seed": args.seeds[0],
         **({"seeds": args.seeds} if len(args.seeds) > 1 else {}),
         "throws": args.throws,
+        **({"realtime": True} if args.realtime else {}),
         "plant": {
             **plant["plant"].describe(),
             "feedback": plant["feedback"],

@@ -33,6 +33,7 @@ from dexmpc.cost.weights import ConfigError, load_cost_config
 from dexmpc.media.plots import plot_ball_height, plot_rotation, plot_term_costs, rotation_angle, term_cost_series
 from dexmpc.models.scene import SceneOptions, build_scene
 from dexmpc.runtime.bench import machine_info as bench_machine_info
+from dexmpc.runtime.closed_loop import CONTROL_HZ
 from dexmpc.runtime.episode import file_planner, planner_settings, run_task
 from dexmpc.runtime.eval_resume import SERIES_DIR
 from dexmpc.runtime.outputs import check_output_path, write_json, write_text_atomic
@@ -67,6 +68,7 @@ class EpisodeSpec:
     # RunSpec's plant, feedback and joint_feedback (empty: the planner's own model, full state)
     plant_options: dict = field(default_factory=dict)
     planner: dict = field(default_factory=dict)  # RunSpec's planner settings (empty: the task's)
+    realtime: bool = False  # RunSpec's: the planner on the wall clock, on all cores (one episode at a time)
 
 
 def parse_tasks(text: str) -> list[str]:
@@ -106,6 +108,7 @@ def plan_episodes(
     throws: int = 100,
     plant_options: Mapping[str, object] | None = None,
     planner: Mapping[str, object] | None = None,
+    realtime: bool = False,
 ) -> list[EpisodeSpec]:
     """The episodes for `tasks`, as each task's `eval_episodes` declares. duration None:
     DEFAULT_EVAL_DURATION_S, or, for a task with an `until_done_text` (catching), until it stops
@@ -151,6 +154,7 @@ def plan_episodes(
                     task_options=options,
                     plant_options=dict(plant_options or {}),
                     planner=dict(planner or {}),
+                    realtime=realtime,
                 )
             )
     for spec in specs:  # RunSpec's checks (flags that do not go together) here, not in every worker
@@ -191,14 +195,16 @@ def episode_series(task: str, result: dict, log) -> dict:
 
 
 def episode_run_spec(spec: EpisodeSpec) -> RunSpec:
-    """The run of one episode (single-threaded); constructing it validates it (ConfigError, one line)."""
+    """The run of one episode (lock-step: single-threaded; real time: on all cores); constructing
+    it validates it (ConfigError, one line)."""
     return RunSpec(
         spec.task,
         axis=spec.axis,
         duration=spec.duration,
         seed=spec.seed,
         weights_path=spec.weights_path,
-        nthread=1,
+        realtime=spec.realtime,
+        nthread=None if spec.realtime else 1,
         task_options=spec.task_options,
         planner=spec.planner,
         **spec.plant_options,
@@ -291,8 +297,8 @@ def run_episodes(
 # --- outputs ----------------------------------------------------------------------------------
 
 
-def machine_info() -> dict:
-    info = bench_machine_info(1)
+def machine_info(realtime: bool = False) -> dict:
+    info = bench_machine_info((os.cpu_count() or 1) if realtime else 1)  # real time: RolloutBackend's default
     info["nthread_per_episode"] = info.pop("nthread")
     return info
 
@@ -368,6 +374,25 @@ def _plant_text(plant: Mapping | None) -> str:
     return f"{where}, {sensing}"
 
 
+def _mode_text(settings: Mapping) -> str:
+    if settings.get("realtime"):
+        return (
+            "real-time planning (the planner iterating in a thread on the wall clock, on all cores, one episode "
+            "at a time; the iterations it managed per 1/30 s control step are in the Episodes table)"
+        )
+    return "lock-step planning (each episode's planner iterations per 1/30 s control step are in the Episodes table)"
+
+
+def _iterations_per_step(entry: Mapping) -> str:
+    """Lock-step: the planner's iterations per control step; real time: how many it managed, on average."""
+    config = entry.get("config") or {}
+    if config.get("mode") != "realtime":
+        return str((config.get("planner") or {}).get("iterations", "-"))
+    done = (entry.get("timing") or {}).get("planner_iterations")
+    steps = round((entry.get("simulated_s") or 0.0) * CONTROL_HZ)
+    return f"{done / steps:.2f}" if done is not None and steps else "-"
+
+
 def results_markdown(outcome: EvalOutcome, settings: Mapping, machine: Mapping, plots: Sequence[str]) -> str:
     names = [s.name for s in outcome.specs]
     tasks = list(dict.fromkeys(s.task for s in outcome.specs))
@@ -378,8 +403,7 @@ def results_markdown(outcome: EvalOutcome, settings: Mapping, machine: Mapping, 
         "# dexmpc eval: results beside the paper's Table III",
         "",
         f"Simulated time per episode: {settings['duration_text']}; {_seeds_text(settings)}; our hand model; "
-        f"{_plant_text(settings.get('plant'))}; lock-step planning (each episode's planner iterations "
-        "per 1/30 s control step are in the Episodes table); weights: the tasks' "
+        f"{_plant_text(settings.get('plant'))}; {_mode_text(settings)}; weights: the tasks' "
         "defaults (as `dexmpc run TASK` without --weights)"
         + "".join(f", {t} from {p}" for t, p in settings["weights"].items())
         + "; each episode's weights are in results.json.",
@@ -429,7 +453,7 @@ def results_markdown(outcome: EvalOutcome, settings: Mapping, machine: Mapping, 
             lines.append(f"| {name} | failed: {error} | - | - | - | - | - |")
         else:
             timing = entry.get("timing") or {}
-            iterations = ((entry.get("config") or {}).get("planner") or {}).get("iterations", "-")
+            iterations = _iterations_per_step(entry)
             lines.append(
                 f"| {name} | ok | {_num(entry.get('simulated_s'), 1)} | {_num(timing.get('wall_time_s'), 1)} | "
                 f"{_num(timing.get('realtime_factor'), 3)} | {_num(timing.get('median_plan_ms'), 1)} | {iterations} |"
@@ -440,7 +464,7 @@ def results_markdown(outcome: EvalOutcome, settings: Mapping, machine: Mapping, 
         "",
         f"- processor: {machine.get('processor')}",
         f"- CPUs: {machine.get('cpu_count')} ({machine.get('usable_cpus')} usable); "
-        f"{settings['workers']} worker processes, {machine.get('nthread_per_episode')} rollout thread per episode",
+        f"{settings['workers']} worker processes, {machine.get('nthread_per_episode')} rollout thread(s) per episode",
         f"- load average (1, 5, 15 min): {machine.get('load_average')} at the start, "
         f"{machine.get('load_average_end')} at the end",
         f"- {machine.get('platform')}; Python {machine.get('python')}; MuJoCo {machine.get('mujoco')}",
