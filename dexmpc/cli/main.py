@@ -67,6 +67,7 @@ from dexmpc.cli.robust_args import add_robust_arguments, robust_settings
 from dexmpc.cost.weights import ConfigError
 from dexmpc.models.official import ModelLoadError
 from dexmpc.planners.registry import parameter_field, planner_names
+from dexmpc.planners.rollout_backend import rollout_threads
 from dexmpc.runtime.bench import bench_planner, machine_info
 from dexmpc.runtime.bench_tracker import bench_tracker
 from dexmpc.runtime.closed_loop import PlantDiverged
@@ -527,7 +528,7 @@ def _cmd_bench_gui(args: argparse.Namespace) -> int:
         raise ConfigError(f"the GUI needs viser: pip install 'dexmpc[gui]' ({exc})") from None
     options = REFERENCE_TASK[1] if args.task == REFERENCE_TASK[0] else {}
     with _status(Console(stderr=True), "benchmarking the GUI") as status:
-        result = {"machine": machine_info(args.nthread or os.cpu_count() or 1),
+        result = {"machine": machine_info(rollout_threads(args.nthread)),
                   **bench_gui(args.task, args.duration, args.nthread, options, on_progress=status)}  # fmt: skip
     table = Table(title=f"GUI, {args.task} in real time, {args.duration:g} s", show_header=False)
     table.add_column("measure")

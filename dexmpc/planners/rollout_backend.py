@@ -21,12 +21,17 @@ def set_state(model: mujoco.MjModel, data: mujoco.MjData, state: np.ndarray) -> 
     mujoco.mj_setState(model, data, state, STATE_SPEC)
 
 
+def rollout_threads(nthread: int | None = None) -> int:
+    """The rollout threads a backend asked for `nthread` runs on (None: one per CPU)."""
+    return max(1, nthread if nthread is not None else (os.cpu_count() or 1))
+
+
 class RolloutBackend:
     """Rolls K open-loop control sequences out from one state on `nthread` threads."""
 
     def __init__(self, model: mujoco.MjModel, nthread: int | None = None) -> None:
         self.model = model
-        self.nthread = max(1, nthread if nthread is not None else (os.cpu_count() or 1))
+        self.nthread = rollout_threads(nthread)
         self.datas = [mujoco.MjData(model) for _ in range(self.nthread)]
         self._pool = rollout.Rollout(nthread=self.nthread if self.nthread > 1 else 0)
         self.nstate = mujoco.mj_stateSize(model, STATE_SPEC)

@@ -32,6 +32,7 @@ import numpy as np
 from dexmpc.cost.weights import ConfigError, load_cost_config
 from dexmpc.media.plots import plot_ball_height, plot_rotation, plot_term_costs, rotation_angle, term_cost_series
 from dexmpc.models.scene import SceneOptions, build_scene
+from dexmpc.planners.rollout_backend import rollout_threads
 from dexmpc.runtime.bench import machine_info as bench_machine_info
 from dexmpc.runtime.closed_loop import CONTROL_HZ
 from dexmpc.runtime.episode import file_planner, planner_settings, run_task
@@ -298,7 +299,7 @@ def run_episodes(
 
 
 def machine_info(realtime: bool = False) -> dict:
-    info = bench_machine_info((os.cpu_count() or 1) if realtime else 1)  # real time: RolloutBackend's default
+    info = bench_machine_info(rollout_threads(None if realtime else 1))  # real time: the backend's default
     info["nthread_per_episode"] = info.pop("nthread")
     return info
 
